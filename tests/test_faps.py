@@ -93,8 +93,10 @@ def test_video_tracks_resample_to_the_audio_rate(fps):
     t_video = np.arange(int(seconds * fps)) / fps
     track = np.sin(2 * np.pi * 1.5 * t_video)[:, None]
     up = resample_track(track, fps, 100.0)
+    assert len(up) == int(seconds * 100)  # the same duration
     t_audio = np.arange(len(up)) / 100.0
-    assert t_audio[-1] <= t_video[-1] + 1e-9
+    inside = t_audio <= t_video[-1]
+    up, t_audio = up[inside], t_audio[inside]
     # 1.5 Hz at 15 fps is 10 frames a period: interpolation error at the peaks is ~(2 pi f / fps)^2 / 8.
     np.testing.assert_allclose(up[:, 0], np.sin(2 * np.pi * 1.5 * t_audio), atol=0.06)
 

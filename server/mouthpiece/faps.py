@@ -192,7 +192,8 @@ def resample_track(values: np.ndarray, src_rate: float, dst_rate: float, n_out: 
     Frame k of a track sits at time ``k / rate``.  Shape-preserving cubic (PCHIP) interpolation
     between frames (no overshoot), the end values held beyond them; NaN (lost frames) are interpolated over first.  When
     down-sampling, the track is first low-passed with a Gaussian of sigma = half the output
-    period so that nothing aliases.  ``n_out`` defaults to the frames covering the input span.
+    period so that nothing aliases.  ``n_out`` defaults to the same duration: a frame stands for ``1 / rate``
+    seconds, so ``n_in`` frames at ``src_rate`` become ``round(n_in * dst_rate / src_rate)``.
     """
     values = np.asarray(values, dtype=float)
     if values.ndim == 1:
@@ -207,7 +208,7 @@ def resample_track(values: np.ndarray, src_rate: float, dst_rate: float, n_out: 
 
         values = gaussian_filter1d(values, sigma=0.5 * src_rate / dst_rate, axis=0, mode="nearest")
     if n_out is None:
-        n_out = int(np.floor((values.shape[0] - 1) * dst_rate / src_rate + 1e-9)) + 1
+        n_out = max(1, int(round(values.shape[0] * dst_rate / src_rate)))
     src_t = frame_times(values.shape[0], src_rate)
     dst_t = np.clip(frame_times(n_out, dst_rate), src_t[0], src_t[-1])
     if values.shape[0] < 3:

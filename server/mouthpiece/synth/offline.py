@@ -1,0 +1,90 @@
+"""Offline synthesis: audio features -> visual features (paper section 5), then smoothing.
+
+``synthesize_visual`` is the pure core; ``synthesize`` runs it on raw audio for a model
+bundle, at any requested output frame rate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..faps import resample_track
+from ..features import FeatureConfig, mfcc
+from ..hmm import AudioVisualMap
+from .smoothing import smooth
+
+METHODS = ("viterbi", "posterior")
+
+
+@dataclass(frozen=True)
+class SynthesisOptions:
+    """How audio is turned into FAPs.
+
+    method : "viterbi" (the paper: the conditional mean of the decoded state) or "posterior"
+        (sum over states of the posterior times the conditional mean).
+    sigma_frames : Gaussian smoothing sigma, in feature frames (0 = none).
+    """
+
+    method: str = "viterbi"
+    sigma_frames: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise InputError(f"decoder method must be one of {METHODS}, got {self.method!r}")
+        if not self.sigma_frames >= 0:
+            raise InputError(f"sigma_frames must be >= 0, got {self.sigma_frames}")
+
+
+def synthesize_visual(avmap: AudioVisualMap, audio: np.ndarray, options: SynthesisOptions) -> np.ndarray:
+    """Visual features ``(T, n_visual)`` for audio features ``(T, n_audio)`` of one utterance."""
+    audio = np.asarray(audio, dtype=float)
+    if audio.ndim != 2 or audio.shape[1] != avmap.n_audio:
+        raise InputError(f"audio features must be (T, {avmap.n_audio}), got shape {audio.shape}")
+    if len(audio) == 0:
+        raise InputError("no audio frames to synthesise from")
+    visual = avmap.predict(audio, method=options.method)
+    return smooth(visual, options.sigma_frames)
+
+
+@dataclass
+class FapTrack:
+    """A synthesised FAP track: values (n_frames, n_faps) in FAPU at ``rate`` frames/s."""
+
+    values: np.ndarray
+    fap_ids: list[int]
+    rate: float
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(len(self.values)) / self.rate
+
+
+def synthesize(
+    avmap: AudioVisualMap,
+    feature_config: FeatureConfig,
+    fap_ids: list[int],
+    samples: np.ndarray,
+    sr: int,
+    options: SynthesisOptions = SynthesisOptions(),
+    output_rate: float | None = None,
+    features: np.ndarray | None = None,
+) -> FapTrack:
+    """FAPs for a whole recording.
+
+    ``features`` may be given when they were computed elsewhere (the bundle's ONNX graph);
+    otherwise the librosa reference computes them.  ``output_rate`` defaults to the feature
+    frame rate; any other rate is resampled (low-passed when lower).
+    """
+    if features is None:
+        features = mfcc(samples, sr, feature_config)
+    visual = synthesize_visual(avmap, features, options)
+    rate = feature_config.frame_rate
+    if output_rate is not None and output_rate != rate:
+        if output_rate <= 0:
+            raise InputError(f"output rate must be positive, got {output_rate}")
+        visual = resample_track(visual, rate, output_rate)
+        rate = float(output_rate)
+    return FapTrack(visual, list(fap_ids), rate)
