@@ -1,0 +1,51 @@
+"""The checked-in generated code is exactly what proto/generate.sh makes from the schema, and it imports."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from google.protobuf import __version__ as protobuf_version
+
+REPO = Path(__file__).resolve().parents[1]
+WIRE = REPO / "server" / "mouthpiece" / "wire"
+
+
+def test_generated_code_matches_schema(tmp_path: Path) -> None:
+    subprocess.run(["sh", str(REPO / "proto" / "generate.sh"), str(tmp_path)], check=True,
+                   env={"PYTHON": sys.executable, "PATH": "/usr/bin:/bin"}, timeout=60)
+    for name in ("stream_pb2.py", "stream_pb2.pyi"):
+        fresh = (tmp_path / name).read_bytes()
+        assert fresh == (WIRE / name).read_bytes(), (
+            f"server/mouthpiece/wire/{name} differs from what proto/generate.sh makes from "
+            f"proto/mouthpiece/v1/stream.proto: run proto/generate.sh and commit")
+
+
+def test_generated_code_imports_with_installed_runtime() -> None:
+    # A fresh interpreter, so the version check in the generated module runs for real.
+    code = ("from mouthpiece.wire import stream_pb2 as pb; "
+            "m = pb.ServerMessage(faps=pb.FapFrames(first_frame=3)); "
+            "assert pb.ServerMessage.FromString(m.SerializeToString()).faps.first_frame == 3; "
+            "print(pb.DESCRIPTOR.package)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, f"protobuf {protobuf_version}: {out.stderr}"
+    assert out.stdout.strip() == "mouthpiece.v1"
+
+
+def test_schema_cases_and_error_codes_match_python_enums() -> None:
+    from mouthpiece.wire import codec
+    from mouthpiece.wire import stream_pb2 as pb
+
+    proto_codes = {v.name.removeprefix("ERROR_CODE_"): v.number for v in pb.ErrorCode.DESCRIPTOR.values}
+    assert proto_codes == {c.name: int(c) for c in codec.ErrorCode}
+    for c in codec.ErrorCode:
+        if c is not codec.ErrorCode.UNSPECIFIED:
+            assert codec.close_code(c) == 4000 + int(c)
+            assert codec.CloseCode[c.name] == 4000 + int(c)
+    client = {f.name: f.number for f in pb.ClientMessage.DESCRIPTOR.oneofs_by_name["message"].fields}
+    server = {f.name: f.number for f in pb.ServerMessage.DESCRIPTOR.oneofs_by_name["message"].fields}
+    # Tags are forever: this table changes only by additions.
+    assert client == {"hello": 1, "audio": 2, "end": 3, "join": 4, "leave": 5, "mute": 6}
+    assert server == {"ready": 1, "faps": 2, "error": 3, "end": 4, "room_state": 5, "presence": 6,
+                      "participant_audio": 7, "participant_faps": 8}
