@@ -14,6 +14,7 @@ Public API
 from . import kernels
 from .mapping import AudioVisualMap, conditional_gains, conditional_mean
 from .model import ConvergenceMonitor, ConvergenceWarning, JointHMM
+from .streaming import FixedLagSmoother, FixedLagViterbi
 
 __all__ = [
     "JointHMM",
@@ -22,5 +23,7 @@ __all__ = [
     "AudioVisualMap",
     "conditional_mean",
     "conditional_gains",
+    "FixedLagViterbi",
+    "FixedLagSmoother",
     "kernels",
 ]
