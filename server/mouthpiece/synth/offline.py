@@ -14,7 +14,7 @@ from ..errors import InputError
 from ..faps import resample_track
 from ..features import FeatureConfig, mfcc
 from ..hmm import AudioVisualMap
-from .smoothing import smooth
+from .smoothing import apply_kernel, decimation_factor, output_kernel
 
 METHODS = ("viterbi", "posterior")
 
@@ -38,15 +38,19 @@ class SynthesisOptions:
             raise InputError(f"sigma_frames must be >= 0, got {self.sigma_frames}")
 
 
-def synthesize_visual(avmap: AudioVisualMap, audio: np.ndarray, options: SynthesisOptions) -> np.ndarray:
-    """Visual features ``(T, n_visual)`` for audio features ``(T, n_audio)`` of one utterance."""
+def synthesize_visual(avmap: AudioVisualMap, audio: np.ndarray, options: SynthesisOptions, step: int = 1) -> np.ndarray:
+    """Visual features for audio features ``(T, n_audio)`` of one utterance.
+
+    Returns ``(ceil(T / step), n_visual)``: every ``step``-th frame of the smoothed track (the
+    smoothing Gaussian widened to at least ``step / 2`` frames so that decimation does not alias).
+    """
     audio = np.asarray(audio, dtype=float)
     if audio.ndim != 2 or audio.shape[1] != avmap.n_audio:
         raise InputError(f"audio features must be (T, {avmap.n_audio}), got shape {audio.shape}")
     if len(audio) == 0:
         raise InputError("no audio frames to synthesise from")
     visual = avmap.predict(audio, method=options.method)
-    return smooth(visual, options.sigma_frames)
+    return apply_kernel(visual, output_kernel(options.sigma_frames, step))[::step]
 
 
 @dataclass
@@ -76,15 +80,20 @@ def synthesize(
 
     ``features`` may be given when they were computed elsewhere (the bundle's ONNX graph);
     otherwise the librosa reference computes them.  ``output_rate`` defaults to the feature
-    frame rate; any other rate is resampled (low-passed when lower).
+    frame rate.  A rate that divides it (50, 25, 20, ... for 100) is an exact decimation, the
+    same as the streaming session's; any other rate is resampled (low-passed when lower).
     """
     if features is None:
         features = mfcc(samples, sr, feature_config)
-    visual = synthesize_visual(avmap, features, options)
     rate = feature_config.frame_rate
-    if output_rate is not None and output_rate != rate:
-        if output_rate <= 0:
-            raise InputError(f"output rate must be positive, got {output_rate}")
-        visual = resample_track(visual, rate, output_rate)
-        rate = float(output_rate)
-    return FapTrack(visual, list(fap_ids), rate)
+    if output_rate is None or output_rate == rate:
+        return FapTrack(synthesize_visual(avmap, features, options), list(fap_ids), rate)
+    if output_rate <= 0:
+        raise InputError(f"output rate must be positive, got {output_rate}")
+    try:
+        step = decimation_factor(rate, output_rate)
+    except InputError:
+        visual = resample_track(synthesize_visual(avmap, features, options), rate, output_rate)
+    else:
+        visual = synthesize_visual(avmap, features, options, step)
+    return FapTrack(visual, list(fap_ids), float(output_rate))
