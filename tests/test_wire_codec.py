@@ -53,7 +53,9 @@ def test_check_quant_steps_refuses_a_step_too_coarse_for_its_range() -> None:
     with pytest.raises(ValueError, match="not a positive integer"):
         codec.check_quant_steps([0], [(0, 10)])
     table = dict(codec.FAP_TABLE)
-    table[51] = ("MNS", -100.0, 100.0, 4)  # range 200 → a step of 4 has error 2 = 1 %: refused
+    table[51] = ("MNS", -300.0, 300.0, 8)  # range 600: error 4 < 1 % (6): accepted
+    codec.default_fap_format(table=table)
+    table[51] = ("MNS", -200.0, 200.0, 8)  # range 400 → error 4 = 1 %: refused
     with pytest.raises(ValueError, match="FAP 51"):
         codec.default_fap_format(table=table)
 
@@ -124,7 +126,7 @@ def test_encoder_decoder_stream_with_periodic_keyframes_and_late_joiner(rng) -> 
 
     full = codec.FapDecoder(fmt)
     out = np.concatenate([full.push(m)[1] for m in msgs])
-    assert np.abs(out - values).max() <= 2.0 + 1e-4  # step 4 → at most 2 FAPU
+    assert np.abs(out - values).max() <= 4.0 + 1e-4  # step 8 → at most 4 FAPU
     late = codec.FapDecoder(fmt)  # joins at message 4 (frame 16): skips until the keyframe at 24
     got = [late.push(m) for m in msgs[4:]]
     assert [g is None for g in got[:2]] == [True, True] and late.skipped == 2
@@ -305,3 +307,10 @@ def test_unknown_fields_inside_a_known_case_are_tolerated() -> None:
     newer = bytes([0x0A, len(inner)]) + inner
     assert codec.decode_client_message(newer).hello.sample_rate == 16000
     assert len(newer) == len(data) + 3
+
+
+def test_wire_fap_table_units_agree_with_the_fap_table() -> None:
+    from mouthpiece import faps
+
+    for fap_id, (unit, _, _, _) in codec.FAP_TABLE.items():
+        assert faps.FAP_TABLE[fap_id].unit == unit, f"FAP {fap_id}"

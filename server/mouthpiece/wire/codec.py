@@ -175,24 +175,27 @@ _UNIT_NAMES = {"MNS": pb.FAP_UNIT_MNS, "MW": pb.FAP_UNIT_MW, "ENS": pb.FAP_UNIT_
 
 # FAP id → (unit, range low, range high in FAPU, quantisation step in FAPU).
 # Ranges: lip and jaw displacements stay within one mouth-nose separation / mouth width of neutral,
-# i.e. ±1024 FAPU (MNS = MNS0/1024, MW = MW0/1024). Step 4 FAPU → max error 2 FAPU = 0.1 % of the
-# 2048-FAPU range (requirement: < 1 %), ≈ 0.06 mm at MNS0 ≈ 30 mm, well below lip-tracking noise
-# (~0.2 mm) and below one pixel of a rendered face. A coarser step saves ~1 bit per doubling per value
-# (benchmarks/bandwidth.py measures 4 vs 8 vs 16); 4 already meets the 1 kbit/s budget.
+# i.e. ±1024 FAPU (MNS = MNS0/1024, MW = MW0/1024).
+# Step 8 FAPU → max error 4 FAPU = 0.2 % of the 2048-FAPU range (requirement: < 1 %; RMS error
+# 8/sqrt(12) = 2.3 FAPU), i.e. 0.12 mm at MNS0 = 30 mm: a quarter of a pixel on a 500-px face, and
+# several times below the noise of the training tracks themselves (MediaPipe on 160-256 px video:
+# ~1 px ≈ 10-17 FAPU; EMA coils ~0.5 mm ≈ 17 FAPU). It is MPEG-4 FBA's own default step for these
+# FAPs (2) at fap_quant 4. Halving it to 4 costs ~1 bit per value (~+90 bit/s for 4 FAPs at 25 fps) and
+# puts real lip tracks just over the 1 kbit/s budget (benchmarks/bandwidth.py measures both).
 FAP_TABLE: Mapping[int, tuple[str, float, float, int]] = {
-    3: ("MNS", -1024.0, 1024.0, 4),   # open_jaw
-    4: ("MNS", -1024.0, 1024.0, 4),   # lower_t_midlip
-    5: ("MNS", -1024.0, 1024.0, 4),   # raise_b_midlip
-    51: ("MNS", -1024.0, 1024.0, 4),  # lower_t_midlip_o
-    52: ("MNS", -1024.0, 1024.0, 4),  # raise_b_midlip_o
-    53: ("MW", -1024.0, 1024.0, 4),   # stretch_l_cornerlip_o
-    54: ("MW", -1024.0, 1024.0, 4),   # stretch_r_cornerlip_o
-    55: ("MNS", -1024.0, 1024.0, 4),  # lower_t_lip_lm_o
-    56: ("MNS", -1024.0, 1024.0, 4),  # lower_t_lip_rm_o
-    57: ("MNS", -1024.0, 1024.0, 4),  # raise_b_lip_lm_o
-    58: ("MNS", -1024.0, 1024.0, 4),  # raise_b_lip_rm_o
-    59: ("MNS", -1024.0, 1024.0, 4),  # raise_l_cornerlip_o
-    60: ("MNS", -1024.0, 1024.0, 4),  # raise_r_cornerlip_o
+    3: ("MNS", -1024.0, 1024.0, 8),   # open_jaw
+    4: ("MNS", -1024.0, 1024.0, 8),   # lower_t_midlip
+    5: ("MNS", -1024.0, 1024.0, 8),   # raise_b_midlip
+    51: ("MNS", -1024.0, 1024.0, 8),  # lower_t_midlip_o
+    52: ("MNS", -1024.0, 1024.0, 8),  # raise_b_midlip_o
+    53: ("MW", -1024.0, 1024.0, 8),   # stretch_l_cornerlip_o
+    54: ("MW", -1024.0, 1024.0, 8),   # stretch_r_cornerlip_o
+    55: ("MNS", -1024.0, 1024.0, 8),  # lower_t_lip_lm_o
+    56: ("MNS", -1024.0, 1024.0, 8),  # lower_t_lip_rm_o
+    57: ("MNS", -1024.0, 1024.0, 8),  # raise_b_lip_lm_o
+    58: ("MNS", -1024.0, 1024.0, 8),  # raise_b_lip_rm_o
+    59: ("MNS", -1024.0, 1024.0, 8),  # raise_l_cornerlip_o
+    60: ("MNS", -1024.0, 1024.0, 8),  # raise_r_cornerlip_o
 }
 
 

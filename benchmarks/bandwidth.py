@@ -1,0 +1,196 @@
+"""Bytes per second on the wire, per stream and direction, for the Mouthpiece protocol (proto/).
+
+    .venv/bin/python benchmarks/bandwidth.py [--seconds 60]
+
+Server → client: FapFrames for 4 FAPs (51, 52, 59, 60) at 25 and 100 fps, batched 40 / 80 / 200 ms per
+message, each message = WebSocket frame header (2 bytes below 126 payload bytes; server frames are not
+masked) + ServerMessage envelope + FapFrames, coded by mouthpiece.wire.codec exactly as the server sends it.
+Trajectories: (a) real lip tracks — Haskins EMA lip coils (../shared/data/ema/haskins: UL, LL and the
+mouth-corner coil ML, vertical axis, 100 Hz), displacement from the first frame in FAPU with an assumed
+MNS0 = 30 mm; (b) synthetic syllable-rate lip openings (3-6 per second, 80-300 FAPU), slow corner motion
+and white tracker noise (sigma 3 FAPU), 60 s. Client → server: PCM16 16 kHz AudioChunks of 20 / 40 / 100 ms
+(+ 6-byte masked WebSocket client header). Not counted: TCP/IP/TLS headers (~40-60 bytes per packet; with
+Nagle/delayed ACKs and 200 ms batching that is ~2-3 kbit/s more on a real network, the same for any
+payload coding), the one-off Hello/Ready.
+
+The "varint" column shows what the same deltas cost as `repeated sint32` (zigzag varints) instead of the
+Rice-coded `residuals` bit stream — the reason the schema uses the latter.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from mouthpiece.faps import resample_track
+from mouthpiece.wire import codec
+from mouthpiece.wire import stream_pb2 as pb
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+FAPS = (51, 52, 59, 60)
+SR = 16000
+TARGET_BPS = 1000.0
+
+
+def ws_header(payload: int, *, masked: bool) -> int:
+    n = 2 if payload < 126 else 4 if payload < 65536 else 10
+    return n + (4 if masked else 0)
+
+
+def _varint_len(u: int) -> int:
+    n = 1
+    while u >= 0x80:
+        u >>= 7
+        n += 1
+    return n
+
+
+def real_tracks(mns0_mm: float = 30.0) -> np.ndarray | None:
+    """Haskins EMA lips as (n_frames, 4) FAPU at 100 Hz, or None without the data."""
+    files = sorted((SHARED / "ema" / "haskins").glob("*.mat"))
+    if not files:
+        return None
+    import scipy.io as sio
+
+    fapu = mns0_mm / 1024.0
+    parts = []
+    for f in files:
+        m = sio.loadmat(f, squeeze_me=True, struct_as_record=False)
+        data = m[[k for k in m if not k.startswith("__")][0]]
+        sensors = {s.NAME: np.asarray(s.SIGNAL, dtype=np.float64) for s in data}
+        z = {n: sensors[n][:, 2] for n in ("UL", "LL", "ML")}
+        for n in z:  # EMA drops out now and then: hold the last good value
+            v = z[n]
+            bad = ~np.isfinite(v)
+            if bad.any():
+                idx = np.where(~bad, np.arange(v.size), 0)
+                z[n] = v[np.maximum.accumulate(idx)]
+        d = {n: (z[n] - z[n][0]) / fapu for n in z}
+        # FAP 51 lower_t_midlip_o: positive down; 52 raise_b_midlip_o: positive up; 59/60 corners up.
+        parts.append(np.stack([-d["UL"], d["LL"], d["ML"], d["ML"]], axis=1))
+    return np.concatenate(parts)
+
+
+def synthetic_tracks(seconds: float, rate: float, rng: np.random.Generator) -> np.ndarray:
+    """Smooth syllable-like lip openings plus tracker noise, (n_frames, 4) FAPU at ``rate``."""
+    n = int(seconds * rate)
+    t = np.arange(n) / rate
+    opening = np.zeros(n)
+    pos = 0.0
+    while pos < seconds:
+        dur = rng.uniform(0.12, 0.3)
+        amp = rng.uniform(80, 300)
+        m = (t >= pos) & (t < pos + dur)
+        opening[m] += amp * np.sin(np.pi * (t[m] - pos) / dur) ** 2
+        pos += dur + (rng.uniform(0.3, 1.0) if rng.random() < 0.15 else rng.uniform(0.0, 0.08))
+    spread = 40 * np.sin(2 * np.pi * 0.3 * t + rng.uniform(0, 6)) + 15 * np.sin(2 * np.pi * 1.7 * t)
+    out = np.stack([-0.25 * opening, -opening, spread, spread * 0.9], axis=1)
+    return out + rng.normal(0, 3.0, out.shape)
+
+
+def fap_stream_rate(values: np.ndarray, fps: float, batch_s: float, *, step: int, keyframe_s: float
+                    ) -> dict[str, float]:
+    period = int(round(SR / fps))
+    table = {f: (u, lo, hi, step) for f, (u, lo, hi, _) in codec.FAP_TABLE.items()}
+    fmt = codec.default_fap_format(FAPS, frame_period_samples=period,
+                                   keyframe_interval=int(round(keyframe_s * fps)), table=table)
+    enc = codec.FapEncoder(fmt)
+    dec = codec.FapDecoder(fmt)
+    per = max(1, int(round(batch_s * fps)))
+    total = total_varint = n_msgs = 0
+    decoded = []
+    prev = None
+    for i in range(0, values.shape[0] - per + 1, per):
+        block = values[i:i + per]
+        frames = enc.encode(block)
+        payload = len(codec.encode_message(pb.ServerMessage(faps=frames)))
+        total += payload + ws_header(payload, masked=False)
+        # The same message with the deltas as packed zigzag varints instead of the Rice bit stream.
+        q = codec.quantise_faps(block, fmt.quant_steps).astype(np.int64)
+        d = np.diff(q, axis=0) if frames.keyframe else np.diff(np.vstack([prev, q]), axis=0)
+        body = sum(_varint_len(int(u)) for u in codec.zigzag_encode(d).ravel())
+        field = (1 + _varint_len(body) + body) if body else 0
+        res = len(frames.residuals)
+        res_field = (1 + _varint_len(res) + res) if res else 0
+        inner = len(frames.SerializeToString()) - res_field + field
+        pv = 1 + _varint_len(inner) + inner
+        total_varint += pv + ws_header(pv, masked=False)
+        prev = q[-1]
+        n_msgs += 1
+        decoded.append(dec.push(pb.ServerMessage.FromString(codec.encode_message(
+            pb.ServerMessage(faps=frames))).faps)[1])
+    seconds = n_msgs * per / fps
+    got = np.concatenate(decoded)
+    err = np.abs(got - values[:got.shape[0]]).max()
+    return {"msgs_per_s": n_msgs / seconds, "bytes_per_msg": total / n_msgs, "Bps": total / seconds,
+            "bps": 8 * total / seconds, "bps_varint": 8 * total_varint / seconds, "max_err": float(err)}
+
+
+def audio_rate(chunk_s: float, seconds: float = 10.0) -> dict[str, float]:
+    n = int(round(chunk_s * SR))
+    chunks = int(seconds / chunk_s)
+    rng = np.random.default_rng(1)
+    total = 0
+    for seq in range(chunks):
+        samples = (rng.normal(0, 0.1, n)).clip(-1, 1)
+        payload = len(codec.encode_message(codec.audio_chunk(seq, samples)))
+        total += payload + ws_header(payload, masked=True)
+    secs = chunks * chunk_s
+    return {"msgs_per_s": chunks / secs, "bytes_per_msg": total / chunks, "Bps": total / secs, "bps": 8 * total / secs}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="length of the synthetic trajectory")
+    args = ap.parse_args()
+    rng = np.random.default_rng(2006)
+
+    sources: list[tuple[str, dict[float, np.ndarray]]] = []
+    real = real_tracks()
+    if real is not None:
+        sources.append(("EMA lips (real, %.1f s)" % (real.shape[0] / 100.0),
+                        {25.0: resample_track(real, 100.0, 25.0), 100.0: real}))
+    else:
+        print(f"(no real lip tracks: {SHARED / 'ema' / 'haskins'} absent; synthetic only)")
+    sources.append((f"synthetic ({args.seconds:g} s)", {fps: synthetic_tracks(args.seconds, fps, rng)
+                                                       for fps in (25.0, 100.0)}))
+
+    hdr = (f"{'stream (server → client)':<28} {'fps':>4} {'batch':>6} {'step':>4} {'key':>5} {'msg/s':>6} "
+           f"{'B/msg':>6} {'B/s':>7} {'bit/s':>7} {'varint':>7} {'max err':>8}  vs 1 kbit/s")
+    print("\nFAP stream: 4 FAPs (51, 52, 59, 60), WebSocket header + envelope + FapFrames per message")
+    print(hdr)
+    print("-" * len(hdr))
+    for name, by_rate in sources:
+        for fps in (25.0, 100.0):
+            for batch in (0.04, 0.08, 0.2):
+                for step, key in ((8, 1.0), (8, 0.0), (4, 1.0)):
+                    if fps == 100.0 and (step, key) != (8, 1.0):
+                        continue
+                    if batch != 0.2 and (step, key) != (8, 1.0):
+                        continue
+                    r = fap_stream_rate(by_rate[fps], fps, batch, step=step, keyframe_s=key)
+                    verdict = ("ok" if r["bps"] <= TARGET_BPS else "over") if fps == 25.0 else ""
+                    keys = "1 s" if key else "each"
+                    print(f"{name:<28} {fps:>4.0f} {batch * 1000:>4.0f}ms {step:>4} {keys:>5} "
+                          f"{r['msgs_per_s']:>6.1f} {r['bytes_per_msg']:>6.1f} {r['Bps']:>7.1f} "
+                          f"{r['bps']:>7.0f} {r['bps_varint']:>7.0f} {r['max_err']:>6.2f} F  {verdict}")
+    print("(key: keyframe every 1 s, or every message; max err: largest |decoded - input| in FAPU; "
+          "range ±1024 FAPU → 1 % = 20.5 FAPU)")
+
+    print("\nAudio (client → server): PCM16LE mono 16 kHz, masked WebSocket header + envelope + AudioChunk")
+    print(f"{'chunk':>8} {'msg/s':>6} {'B/msg':>8} {'B/s':>9} {'kbit/s':>8}")
+    for chunk in (0.02, 0.04, 0.1):
+        r = audio_rate(chunk)
+        print(f"{chunk * 1000:>6.0f}ms {r['msgs_per_s']:>6.1f} {r['bytes_per_msg']:>8.1f} {r['Bps']:>9.0f} "
+              f"{r['bps'] / 1000:>8.1f}")
+
+    print("\nReferences (per stream)")
+    for label, bps in (("PCM16 16 kHz, raw samples", 16000 * 16), ("paper: audio", 30_000 * 8),
+                       ("paper: video", 3_000_000 * 8), ("MPEG-4 FBA FAP stream (typical)", 2000)):
+        print(f"  {label:<34} {bps / 8:>10.0f} B/s {bps / 1000:>9.1f} kbit/s")
+
+
+if __name__ == "__main__":
+    main()
