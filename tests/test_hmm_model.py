@@ -350,7 +350,7 @@ def test_validation_messages(fitted):
     ({"n_states": 2.5}, r"n_states must be an integer >= 1, got 2\.5"),
     ({"covariance_type": "tied"}, r"covariance_type must be one of \('full', 'diag'\), got 'tied'"),
     ({"n_mix": 0}, r"n_mix must be an integer >= 1, got 0"),
-    ({"tol": -1.0}, r"tol must be >= 0, got -1\.0"),
+    ({"tol": float("nan")}, r"tol must be a finite number, got nan"),
     ({"covar_floor": 0.0}, r"covar_floor must be > 0, got 0\.0"),
     ({"init": "random"}, r"init must be one of \('kmeans', 'params'\), got 'random'"),
 ])

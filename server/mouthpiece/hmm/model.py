@@ -82,9 +82,12 @@ def _check_int(name: str, value, minimum: int) -> int:
     return int(value)
 
 
-def _check_real(name: str, value, *, positive: bool) -> float:
+def _check_real(name: str, value, *, positive: bool | None) -> float:
+    """``positive``: True -> > 0, False -> >= 0, None -> any finite value."""
     if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
         raise InputError(f"{name} must be a finite number, got {value!r}")
+    if positive is None:
+        return float(value)
     if (positive and value <= 0) or value < 0:
         raise InputError(f"{name} must be {'> 0' if positive else '>= 0'}, got {value!r}")
     return float(value)
@@ -142,7 +145,7 @@ class JointHMM:
         Maximum EM iterations.
     tol : float
         Stop when the gain in total training log-likelihood (summed over all frames, as in
-        hmmlearn) is below ``tol``.
+        hmmlearn) is below ``tol``.  A negative ``tol`` runs all ``n_iter`` iterations.
     covar_floor : float
         *Relative* covariance floor.  Let ``r_d`` be the training data's variance of feature d
         (features with zero variance use the mean variance of the others, or 1 if all are
@@ -219,7 +222,7 @@ class JointHMM:
         _check_int("n_states", self.n_states, 1)
         _check_int("n_mix", self.n_mix, 1)
         _check_int("n_iter", self.n_iter, 0)
-        _check_real("tol", self.tol, positive=False)
+        _check_real("tol", self.tol, positive=None)
         _check_real("covar_floor", self.covar_floor, positive=True)
         if self.covariance_type not in _COVARIANCE_TYPES:
             raise InputError(
