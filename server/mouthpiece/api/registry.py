@@ -1,0 +1,386 @@
+"""The model registry: validated bundles on disk under ``data_dir/models/{id}/``, plus the default model.
+
+Layout::
+
+    models/{id}/bundle        the uploaded bundle file, byte for byte
+    models/{id}/meta.json     ModelInfo as JSON (written before the directory becomes visible)
+    models/.incoming/         uploads being received and directories being staged
+    models/.trash/            a replaced model's old directory, for the moment of the swap
+    models/.locks/{id}.lock   fcntl lock file, so that several processes sharing data_dir serialise too
+
+Writes are atomic: an upload is streamed to ``.incoming``, validated, staged as a complete directory
+(files fsynced), and made visible with one ``rename``; a replacement moves the old directory to ``.trash``
+first. A failed or interrupted upload leaves nothing under ``models/{id}``; ``start()`` cleans
+``.incoming`` and puts back a trashed directory whose replacement never arrived. Per model id an asyncio
+lock (within the process) and a file lock (across processes) make concurrent uploads and deletes of the
+same id safe; different ids proceed in parallel.
+
+Loaded bundles are cached and shared read-only by every session that uses them. The registry raises
+domain errors only (``UnknownModelError``, ``ModelExistsError``, ``ProtectedModelError``,
+``InvalidModelIdError``); the API layer maps them to statuses.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as _dt
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+import uuid
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mouthpiece.errors import InputError, ModelError, MouthpieceError
+
+log = logging.getLogger("mouthpiece.api.registry")
+
+MODEL_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+BUNDLE_FILE = "bundle"
+META_FILE = "meta.json"
+
+
+class UnknownModelError(MouthpieceError, LookupError):
+    """No registered model has this id."""
+
+
+class ModelExistsError(MouthpieceError):
+    """A model with this id is already registered (upload without replace)."""
+
+
+class ProtectedModelError(MouthpieceError):
+    """The default model cannot be deleted or replaced through the API."""
+
+
+class InvalidModelIdError(InputError):
+    """A model id that cannot name a directory safely."""
+
+
+def check_model_id(model_id: str) -> str:
+    if not isinstance(model_id, str) or not MODEL_ID_RE.fullmatch(model_id):
+        raise InvalidModelIdError(
+            f"model id {str(model_id)[:80]!r} is not valid: use 1-64 characters of A-Z a-z 0-9 . _ -, "
+            f"starting with a letter or digit")
+    return model_id
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the registry tells about a model (the REST metadata)."""
+
+    id: str
+    name: str
+    default: bool
+    size_bytes: int
+    sha256: str
+    uploaded_at: str
+    sample_rate: int
+    feature_rate: float
+    fap_ids: list[int]
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> ModelInfo:
+        return cls(id=str(data["id"]), name=str(data["name"]), default=bool(data.get("default", False)),
+                   size_bytes=int(data["size_bytes"]), sha256=str(data["sha256"]),
+                   uploaded_at=str(data["uploaded_at"]), sample_rate=int(data["sample_rate"]),
+                   feature_rate=float(data["feature_rate"]), fap_ids=[int(x) for x in data["fap_ids"]],
+                   manifest=dict(data.get("manifest") or {}))
+
+
+def describe_bundle(bundle: Any, *, size_bytes: int, sha256: str, default: bool = False,
+                    uploaded_at: str | None = None) -> ModelInfo:
+    """ModelInfo of a loaded bundle (duck-typed on ``mouthpiece.bundle.Bundle``)."""
+    cfg = bundle.feature_config
+    manifest = bundle.manifest if isinstance(bundle.manifest, dict) else dict(bundle.manifest)
+    return ModelInfo(
+        id=str(bundle.id), name=str(bundle.name or bundle.id), default=default, size_bytes=int(size_bytes),
+        sha256=sha256, uploaded_at=uploaded_at or _now(), sample_rate=int(cfg.sr),
+        feature_rate=float(cfg.sr / cfg.hop_length), fap_ids=[int(f) for f in bundle.fap_ids],
+        manifest=json.loads(json.dumps(manifest, default=str)))
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_file_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def sha256_file(path: Path) -> tuple[str, int]:
+    h, n = hashlib.sha256(), 0
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+            n += len(chunk)
+    return h.hexdigest(), n
+
+
+def _default_loader() -> Callable[..., Any]:
+    from mouthpiece.bundle import load_bundle  # noqa: PLC0415 - the bundle module is heavy (onnxruntime)
+
+    return load_bundle
+
+
+@dataclass
+class _Entry:
+    info: ModelInfo
+    path: Path                     # the bundle file (or directory, for a default model given as one)
+    bundle: Any | None = None      # cached loaded Bundle, shared read-only
+    model: Any | None = None       # cached SynthesisModel prepared from it, shared read-only
+
+
+class Registry:
+    """Validated model bundles by id. Build one per app (in the lifespan), then ``await start()``."""
+
+    def __init__(self, models_dir: Path, *, max_bytes: int, max_uncompressed: int,
+                 loader: Callable[..., Any] | None = None) -> None:
+        self.models_dir = Path(models_dir)
+        self.max_bytes = max_bytes
+        self.max_uncompressed = max_uncompressed
+        self._loader = loader
+        self._entries: dict[str, _Entry] = {}
+        self._locks: dict[str, asyncio.Lock] = {}
+        self.default_id: str | None = None
+
+    # ── set-up ──
+
+    @property
+    def incoming_dir(self) -> Path:
+        return self.models_dir / ".incoming"
+
+    @property
+    def _trash_dir(self) -> Path:
+        return self.models_dir / ".trash"
+
+    @property
+    def _locks_dir(self) -> Path:
+        return self.models_dir / ".locks"
+
+    def load(self, source: Path | bytes) -> Any:
+        """Load and fully validate a bundle (blocking; raises ``ModelError``/``BundleError``)."""
+        loader = self._loader or _default_loader()
+        return loader(source, max_bytes=self.max_bytes, max_uncompressed=self.max_uncompressed)
+
+    async def start(self) -> None:
+        """Create the directories, recover from an interrupted swap, and index the stored models."""
+        await asyncio.to_thread(self._scan)
+
+    def _scan(self) -> None:
+        for d in (self.models_dir, self.incoming_dir, self._trash_dir, self._locks_dir):
+            d.mkdir(parents=True, exist_ok=True)
+        for p in self.incoming_dir.iterdir():
+            log.info("removing an unfinished upload %s", p.name)
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+        for p in self._trash_dir.iterdir():
+            model_id = p.name.rsplit(".", 1)[0]
+            target = self.models_dir / model_id
+            if (not p.name.endswith(".deleted") and MODEL_ID_RE.fullmatch(model_id) and not target.exists()
+                    and (p / META_FILE).is_file()):
+                log.warning("restoring model %s: its replacement was interrupted", model_id)
+                os.rename(p, target)
+            else:
+                shutil.rmtree(p, ignore_errors=True)
+        for d in sorted(self.models_dir.iterdir()):
+            if d.name.startswith(".") or not d.is_dir():
+                continue
+            try:
+                info = ModelInfo.from_json(json.loads((d / META_FILE).read_text()))
+                bundle_path = d / BUNDLE_FILE
+                size = bundle_path.stat().st_size
+                if info.id != d.name or size != info.size_bytes:
+                    raise ValueError(f"meta.json says id {info.id!r}, {info.size_bytes} bytes; the directory is "
+                                     f"{d.name!r} with a {size}-byte bundle")
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                log.error("skipping stored model directory %s: %s", d, exc)
+                continue
+            if self.default_id == info.id:
+                log.warning("stored model %s has the default model's id; the default wins", info.id)
+                continue
+            self._entries[info.id] = _Entry(info, bundle_path)
+        log.info("registry ready", extra={"fields": {"models": sorted(self._entries), "dir": str(self.models_dir)}})
+
+    async def register_default(self, source: Path) -> ModelInfo:
+        """Load the default model from a bundle file or directory (not copied into data_dir)."""
+        bundle = await asyncio.to_thread(self.load, source)
+        if source.is_file():
+            digest, size = await asyncio.to_thread(sha256_file, source)
+        else:
+            digest, size = "", sum(p.stat().st_size for p in source.rglob("*") if p.is_file())
+        check_model_id(str(bundle.id))
+        info = describe_bundle(bundle, size_bytes=size, sha256=digest, default=True,
+                               uploaded_at=_dt.datetime.fromtimestamp(source.stat().st_mtime, _dt.UTC)
+                               .isoformat(timespec="seconds").replace("+00:00", "Z"))
+        if info.id in self._entries and not self._entries[info.id].info.default:
+            log.warning("stored model %s is shadowed by the default model of the same id", info.id)
+        self._entries[info.id] = _Entry(info, source, bundle)
+        self.default_id = info.id
+        return info
+
+    # ── reading ──
+
+    def list(self) -> list[ModelInfo]:
+        return sorted((e.info for e in self._entries.values()), key=lambda i: (not i.default, i.id))
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def resolve(self, model_id: str) -> str:
+        """``""`` → the default model's id; raises UnknownModelError for an id that is not registered."""
+        if not model_id:
+            if self.default_id is None:
+                raise UnknownModelError("no model id given and this server has no default model")
+            return self.default_id
+        if model_id not in self._entries:
+            known = ", ".join(sorted(self._entries)[:20]) or "none"
+            raise UnknownModelError(f"no model with id {model_id[:80]!r} (registered: {known})")
+        return model_id
+
+    def get(self, model_id: str) -> ModelInfo:
+        return self._entries[self.resolve(model_id)].info
+
+    def bundle_path(self, model_id: str) -> Path:
+        return self._entries[self.resolve(model_id)].path
+
+    async def get_bundle(self, model_id: str) -> Any:
+        """The loaded bundle (cached after the first use; loaded off the event loop)."""
+        entry = self._entries[self.resolve(model_id)]
+        if entry.bundle is None:
+            async with self._lock(entry.info.id):
+                if entry.bundle is None:
+                    entry.bundle = await asyncio.to_thread(self.load, entry.path)
+        return entry.bundle
+
+    async def get_synthesis_model(self, model_id: str) -> Any:
+        """The model prepared for synthesis (``mouthpiece.synth.model.SynthesisModel``), cached per model."""
+        from mouthpiece.synth.model import SynthesisModel  # noqa: PLC0415
+
+        model_id = self.resolve(model_id)
+        entry = self._entries[model_id]
+        if entry.model is None:
+            bundle = await self.get_bundle(model_id)
+            if entry.model is None:
+                entry.model = await asyncio.to_thread(SynthesisModel.from_bundle, bundle)
+        return entry.model
+
+    # ── writing ──
+
+    def _lock(self, model_id: str) -> asyncio.Lock:
+        lock = self._locks.get(model_id)
+        if lock is None:
+            lock = self._locks[model_id] = asyncio.Lock()
+        return lock
+
+    @contextlib.contextmanager
+    def _file_lock(self, model_id: str):
+        with open(self._locks_dir / f"{model_id}.lock", "a+b") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    def new_upload_path(self) -> Path:
+        """A fresh path in ``.incoming`` for an upload being received (the caller removes it on failure)."""
+        self.incoming_dir.mkdir(parents=True, exist_ok=True)
+        return self.incoming_dir / f"{uuid.uuid4().hex}.upload"
+
+    async def add_upload(self, upload: Path, *, sha256: str, size: int, replace: bool = False) -> ModelInfo:
+        """Validate an uploaded bundle file and store it under its manifest id.
+
+        The upload file is moved into place on success and must be removed by the caller otherwise.
+        """
+        bundle = await asyncio.to_thread(self.load, upload)
+        model_id = check_model_id(str(bundle.id))
+        info = describe_bundle(bundle, size_bytes=size, sha256=sha256)
+        async with self._lock(model_id):
+            if model_id == self.default_id:
+                raise ProtectedModelError(f"model id {model_id!r} is the server's default model; it cannot be "
+                                          f"replaced by an upload (give your bundle another id)")
+            if model_id in self._entries and not replace:
+                raise ModelExistsError(f"a model with id {model_id!r} already exists "
+                                       f"(uploaded {self._entries[model_id].info.uploaded_at}); "
+                                       f"use ?replace=true to replace it")
+            path = await asyncio.to_thread(self._commit, upload, info, replace)
+            self._entries[model_id] = _Entry(info, path, bundle)
+        log.info("model stored", extra={"fields": {"model": model_id, "bytes": size, "replace": replace}})
+        return info
+
+    def _commit(self, upload: Path, info: ModelInfo, replace: bool) -> Path:
+        staged = self.incoming_dir / f"{info.id}.{uuid.uuid4().hex}"
+        target = self.models_dir / info.id
+        with self._file_lock(info.id):
+            if target.exists() and not replace:  # another process stored it meanwhile
+                raise ModelExistsError(f"a model with id {info.id!r} already exists; use ?replace=true to replace it")
+            try:
+                staged.mkdir()
+                os.replace(upload, staged / BUNDLE_FILE)
+                _write_file_atomic(staged / META_FILE, json.dumps(info.to_json(), indent=1).encode())
+                _fsync_dir(staged)
+                trash = None
+                if target.exists():
+                    trash = self._trash_dir / f"{info.id}.{uuid.uuid4().hex}"
+                    os.rename(target, trash)
+                os.rename(staged, target)
+                _fsync_dir(self.models_dir)
+            except BaseException:
+                shutil.rmtree(staged, ignore_errors=True)
+                raise
+            if trash is not None:
+                shutil.rmtree(trash, ignore_errors=True)
+        return target / BUNDLE_FILE
+
+    async def delete(self, model_id: str) -> ModelInfo:
+        model_id = self.resolve(model_id) if model_id else model_id
+        if not model_id:
+            raise UnknownModelError("no model id given")
+        async with self._lock(model_id):
+            entry = self._entries.get(model_id)
+            if entry is None:
+                raise UnknownModelError(f"no model with id {model_id!r}")
+            if entry.info.default:
+                raise ProtectedModelError(f"model {model_id!r} is the server's default model and cannot be deleted")
+            await asyncio.to_thread(self._remove, model_id)
+            del self._entries[model_id]
+        log.info("model deleted", extra={"fields": {"model": model_id}})
+        return entry.info
+
+    def _remove(self, model_id: str) -> None:
+        with self._file_lock(model_id):
+            target = self.models_dir / model_id
+            if target.exists():
+                trash = self._trash_dir / f"{model_id}.{uuid.uuid4().hex}.deleted"
+                os.rename(target, trash)
+                _fsync_dir(self.models_dir)
+                shutil.rmtree(trash, ignore_errors=True)
+
+
+__all__ = ["ModelInfo", "Registry", "UnknownModelError", "ModelExistsError", "ProtectedModelError",
+           "InvalidModelIdError", "ModelError", "check_model_id", "describe_bundle", "sha256_file"]

@@ -1,0 +1,1 @@
+"""One router per resource: models (REST registry), health, the browser client's pages."""

@@ -1,0 +1,27 @@
+"""GET /healthz: liveness plus a few counters."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from pydantic import BaseModel
+
+from mouthpiece import __version__
+from mouthpiece.api.deps import RegistryDep
+
+router = APIRouter(tags=["health"])
+
+
+class Health(BaseModel):
+    status: str
+    version: str
+    models: int
+    default_model: str | None
+    sessions: int
+    max_sessions: int
+
+
+@router.get("/healthz", response_model=Health, summary="Liveness and counters")
+async def healthz(request: Request, registry: RegistryDep) -> Health:
+    sessions = request.app.state.sessions
+    return Health(status="ok", version=__version__, models=len(registry), default_model=registry.default_id,
+                  sessions=sessions.active, max_sessions=sessions.limit)

@@ -1,0 +1,331 @@
+"""WebSocket ``/ws/synthesize``: PCM16 audio in, FAP frames out (wire format: proto/mouthpiece/v1).
+
+A thin loop around one :class:`mouthpiece.synth.stream.StreamSession` per connection::
+
+    client Hello ─▶ Ready     AudioChunk ─▶ session.push ─▶ FapFrames     End ─▶ flush ─▶ FapFrames, End, 1000
+
+Everything the client can get wrong becomes ``Error{code, message}`` followed by close code
+``4000 + code`` (``mouthpiece.wire.codec.CloseCode``); only that connection ends.
+
+Backpressure: outgoing messages go through a bounded queue (``Settings.send_queue_frames`` WebSocket
+messages) drained by one sender task. The sender blocks when the transport's buffer is full (the client does
+not read); once the queue is full too, the client is disconnected with ``TOO_SLOW`` (4012). Memory per
+connection is bounded by the queue plus the transport's 64 KiB high-water mark.
+
+``session.push`` runs inline on the event loop: one 10-100 ms chunk costs well under a millisecond
+(benchmarks/ws_load.py measures it), less than a thread-pool hand-off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, WebSocket
+
+from mouthpiece.errors import InputError, ModelError
+from mouthpiece.wire import codec
+from mouthpiece.wire import stream_pb2 as pb
+from mouthpiece.wire.codec import ErrorCode, WireError
+
+log = logging.getLogger("mouthpiece.api.ws")
+router = APIRouter()
+
+_SENTINEL = None
+SLOW_CLOSE_TIMEOUT_S = 5.0
+"""How long a too-slow client is given to take its Error and close frame before the socket is dropped."""
+
+
+class SessionCounter:
+    """Active WebSocket sessions of this process, against ``Settings.max_sessions``."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.active = 0
+        self.total = 0
+
+    def try_acquire(self) -> bool:
+        if self.active >= self.limit:
+            return False
+        self.active += 1
+        self.total += 1
+        return True
+
+    def release(self) -> None:
+        self.active -= 1
+
+
+class _Disconnected(Exception):
+    def __init__(self, code: int | None) -> None:
+        super().__init__(f"client disconnected (code {code})")
+        self.code = code
+
+
+def choose_output_step(feature_rate: float, fap_rate: float) -> int:
+    """Decimation step from the model's feature rate to the FAP rate a client asked for (0 = feature rate).
+
+    The output rate must divide the feature rate (an exact decimation of the smoothed track), so the server
+    picks the nearest such rate: step = round(feature_rate / fap_rate) >= 1.
+    """
+    if not math.isfinite(fap_rate) or fap_rate < 0 or fap_rate > feature_rate + 1e-9:
+        raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE,
+                        f"Hello.fap_rate {fap_rate!r} is outside 0 (model default) .. {feature_rate:g} fps, "
+                        f"the model's feature rate")
+    if fap_rate == 0:
+        return 1
+    return max(1, int(math.floor(feature_rate / fap_rate + 0.5)))
+
+
+class Connection:
+    """One /ws/synthesize connection: protocol state, the session, the bounded send queue."""
+
+    def __init__(self, ws: WebSocket, settings, registry) -> None:
+        self.ws = ws
+        self.settings = settings
+        self.registry = registry
+        self.queue: asyncio.Queue[bytes | None] = asyncio.Queue(maxsize=settings.send_queue_frames)
+        self.sender: asyncio.Task | None = None
+        self.session = None
+        self.encoder: codec.FapEncoder | None = None
+        self.expected_seq = 0
+        self.model_id = ""
+        self.frames_out = 0
+        self.bytes_in = 0
+        self.bytes_out = 0
+        self.started = time.monotonic()
+        self._send_failed: BaseException | None = None
+
+    # ── receiving ──
+
+    async def receive(self, timeout: float | None = None) -> pb.ClientMessage:
+        timeout = self.settings.idle_timeout_s if timeout is None else timeout
+        try:
+            async with asyncio.timeout(timeout):
+                message = await self.ws.receive()
+        except TimeoutError:
+            raise WireError(ErrorCode.IDLE_TIMEOUT, f"no message from the client for {timeout:g} s "
+                                                    f"(idle timeout)") from None
+        if message["type"] == "websocket.disconnect":
+            raise _Disconnected(message.get("code"))
+        data = message.get("bytes")
+        if data is None:
+            data = message.get("text", "")
+        else:
+            self.bytes_in += len(data)
+            if len(data) > self.settings.max_message_bytes:
+                raise WireError(ErrorCode.MESSAGE_TOO_LARGE, f"message of {len(data)} bytes exceeds the limit "
+                                                             f"of {self.settings.max_message_bytes} bytes")
+        return codec.decode_client_message(data, max_audio_samples=self.settings.max_audio_chunk_samples)
+
+    # ── sending ──
+
+    async def _send_loop(self) -> None:
+        try:
+            while True:
+                data = await self.queue.get()
+                if data is _SENTINEL:
+                    return
+                await self.ws.send_bytes(data)
+                self.bytes_out += len(data)
+        except asyncio.CancelledError:
+            raise
+        except BaseException as exc:  # the socket died; the receive side sees the disconnect
+            self._send_failed = exc
+
+    def enqueue(self, message: pb.ServerMessage) -> None:
+        if self._send_failed is not None:
+            raise _Disconnected(None)
+        data = codec.encode_message(message)
+        try:
+            self.queue.put_nowait(data)
+        except asyncio.QueueFull:
+            raise WireError(ErrorCode.TOO_SLOW, f"the client is not reading its FAP frames: "
+                                                f"{self.queue.qsize()} messages are waiting to be sent (limit "
+                                                f"{self.queue.maxsize})") from None
+
+    def emit(self, block) -> None:
+        n = len(block)
+        if n == 0:
+            return
+        if block.first_index != self.encoder.next_frame:
+            raise RuntimeError(f"session produced frame {block.first_index}, the encoder expected "
+                               f"{self.encoder.next_frame}")
+        values = np.asarray(block.values)
+        for start in range(0, n, codec.MAX_FAP_FRAMES_PER_MESSAGE):
+            part = values[start:start + codec.MAX_FAP_FRAMES_PER_MESSAGE]
+            self.enqueue(pb.ServerMessage(faps=self.encoder.encode(part)))
+        self.frames_out += n
+
+    async def drain(self, timeout: float) -> None:
+        """Let the sender finish what is queued, then stop it."""
+        if self.sender is None:
+            return
+        try:
+            self.queue.put_nowait(_SENTINEL)
+            async with asyncio.timeout(timeout):
+                await asyncio.shield(self.sender)
+        except (asyncio.QueueFull, TimeoutError):
+            pass
+        finally:
+            await self.stop_sender()
+
+    async def stop_sender(self) -> None:
+        if self.sender is not None and not self.sender.done():
+            self.sender.cancel()
+            try:
+                await self.sender
+            except (asyncio.CancelledError, Exception):
+                pass
+        self.sender = None
+
+    # ── the conversation ──
+
+    async def run(self) -> None:
+        first = await self.receive()
+        case = first.WhichOneof("message")
+        if case != "hello":
+            raise WireError(ErrorCode.UNEXPECTED_MESSAGE, f"the first message must be Hello, got {case}")
+        await self.start(first.hello)
+        self.sender = asyncio.create_task(self._send_loop(), name="mouthpiece-ws-send")
+        while True:
+            msg = await self.receive()
+            case = msg.WhichOneof("message")
+            if case == "audio":
+                self.on_audio(msg.audio)
+            elif case == "end":
+                await self.on_end()
+                return
+            elif case == "hello":
+                raise WireError(ErrorCode.UNEXPECTED_MESSAGE, "a second Hello on the same connection; "
+                                                              "open a new connection for a new stream")
+            else:
+                raise WireError(ErrorCode.UNEXPECTED_MESSAGE, f"{case} is not accepted on /ws/synthesize "
+                                                              f"(only AudioChunk and End after Hello)")
+
+    async def start(self, hello: pb.Hello) -> None:
+        from mouthpiece.synth.stream import StreamSession
+
+        try:
+            model_id = self.registry.resolve(hello.model_id)
+        except LookupError as exc:
+            raise WireError(ErrorCode.UNKNOWN_MODEL, str(exc)) from None
+        try:
+            model = await self.registry.get_synthesis_model(model_id)
+        except ModelError as exc:
+            raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be loaded: {exc}") from None
+        config = model.feature_config
+        sr = int(config.sr)
+        if hello.sample_rate not in (0, sr):
+            raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE,
+                            f"Hello.sample_rate {hello.sample_rate} Hz: model {model_id!r} runs at {sr} Hz; "
+                            f"resample on the client (or send 0 to use the model's rate)")
+        feature_rate = float(config.frame_rate)
+        step = choose_output_step(feature_rate, hello.fap_rate)
+        try:
+            session = StreamSession(model, input_rate=sr, output_rate=feature_rate / step)
+            fmt = codec.default_fap_format(model.fap_ids, sample_rate=sr,
+                                           frame_period_samples=int(config.hop_length) * step,
+                                           keyframe_interval=max(1, int(round(feature_rate / step))))
+        except InputError as exc:
+            raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {hello.fap_rate!r}: {exc}") from None
+        except ValueError as exc:
+            raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be streamed: {exc}") from None
+        self.session, self.model_id = session, model_id
+        self.encoder = codec.FapEncoder(fmt)
+        ready = pb.Ready(protocol_version=codec.PROTOCOL_VERSION, model_id=model_id, model_name=model.name,
+                         sample_rate=sr, encoding=pb.SAMPLE_ENCODING_PCM16LE, feature_rate=feature_rate,
+                         algorithmic_latency_samples=int(session.latency_samples), faps=fmt.to_pb(),
+                         max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
+        data = codec.encode_message(pb.ServerMessage(ready=ready))
+        await self.ws.send_bytes(data)
+        self.bytes_out += len(data)
+        log.info("session started", extra={"fields": {
+            "model": model_id, "fap_rate": fmt.fap_rate, "latency_ms": round(session.latency_ms, 1),
+            "client": _client(self.ws)}})
+
+    def on_audio(self, chunk: pb.AudioChunk) -> None:
+        self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
+        self.emit(self.session.push(codec.unpack_pcm16(chunk.samples)))
+
+    async def on_end(self) -> None:
+        self.emit(self.session.flush())
+        self.enqueue(pb.ServerMessage(end=pb.End()))
+        await self.drain(timeout=self.settings.idle_timeout_s)
+        if self._send_failed is not None:
+            raise _Disconnected(None)
+        # The stream is over; a message the client still sends is a protocol error, not silently dropped.
+        try:
+            msg = await self.receive(timeout=self.settings.end_grace_s)
+        except WireError as exc:
+            if exc.code is ErrorCode.IDLE_TIMEOUT:
+                await self.close(codec.CloseCode.NORMAL)
+                return
+            raise
+        raise WireError(ErrorCode.UNEXPECTED_MESSAGE,
+                        f"{msg.WhichOneof('message')} received after End; the stream is over")
+
+    # ── ending ──
+
+    async def close(self, code: int, reason: str = "") -> None:
+        try:
+            async with asyncio.timeout(SLOW_CLOSE_TIMEOUT_S):
+                await self.ws.close(code=int(code), reason=reason)
+        except (TimeoutError, RuntimeError, OSError):
+            pass
+        except Exception:  # starlette's WebSocketDisconnect and friends: the socket is gone already
+            pass
+
+    async def fail(self, error: WireError) -> None:
+        """Send ``Error`` and close with ``4000 + code``; never raises."""
+        if error.code is ErrorCode.TOO_SLOW:
+            await self.stop_sender()  # the queue cannot drain; drop it
+        else:
+            await self.drain(timeout=1.0)  # frames already computed go out before the error
+        try:
+            async with asyncio.timeout(SLOW_CLOSE_TIMEOUT_S):
+                await self.ws.send_bytes(codec.encode_message(error.to_message()))
+        except Exception:  # noqa: BLE001 - the client is gone or not reading: just close
+            pass
+        await self.close(error.close_code, reason=error.code.name.lower())
+
+
+def _client(ws: WebSocket) -> str:
+    client = ws.client
+    return f"{client.host}:{client.port}" if client else ""
+
+
+@router.websocket("/ws/synthesize")
+async def synthesize(websocket: WebSocket) -> None:
+    """Audio in, FAP frames out. Protocol: proto/mouthpiece/v1/stream.proto; close codes: proto/README.md."""
+    app = websocket.app
+    settings, registry, sessions = app.state.settings, app.state.registry, app.state.sessions
+    await websocket.accept()
+    conn = Connection(websocket, settings, registry)
+    if not sessions.try_acquire():
+        log.warning("session refused: at the limit", extra={"fields": {"limit": sessions.limit}})
+        await conn.fail(WireError(ErrorCode.TOO_MANY_SESSIONS,
+                                  f"the server is at its limit of {sessions.limit} concurrent sessions; retry later"))
+        return
+    outcome: dict[str, Any] = {"result": "ok"}
+    try:
+        await conn.run()
+    except WireError as exc:
+        outcome = {"result": "error", "code": exc.code.name, "message": exc.message}
+        await conn.fail(exc)
+    except _Disconnected as exc:
+        outcome = {"result": "disconnected", "close_code": exc.code}
+    except Exception as exc:  # noqa: BLE001 - a bug: tell the client what failed, keep the server up
+        log.exception("session failed")
+        outcome = {"result": "internal", "message": f"{type(exc).__name__}: {exc}"}
+        await conn.fail(WireError(ErrorCode.INTERNAL, f"internal error: {type(exc).__name__}: {exc}"[:500]))
+    finally:
+        await conn.stop_sender()
+        sessions.release()
+        log.info("session ended", extra={"fields": {
+            **outcome, "model": conn.model_id, "frames_out": conn.frames_out, "bytes_in": conn.bytes_in,
+            "bytes_out": conn.bytes_out, "seconds": round(time.monotonic() - conn.started, 3),
+            "client": _client(websocket)}})
