@@ -6,7 +6,7 @@ import numpy as np
 import onnx
 import pytest
 
-from mouthpiece.errors import AudioError, ModelError
+from mouthpiece.errors import AudioError, InputError, ModelError
 from mouthpiece.features import FeatureConfig, load_audio, mfcc, resample
 from mouthpiece.features.onnx_graph import (
     FEATURES_OUTPUT,
@@ -23,6 +23,7 @@ from mouthpiece.features.reference import power_spectrogram, static_features
 
 SR = 16000
 TOL = 1e-3
+pytestmark = pytest.mark.filterwarnings("ignore:n_fft=.*too large")
 
 CONFIGS = {
     "paper": FeatureConfig.paper(),
@@ -170,3 +171,120 @@ def test_extractor_refuses_bad_audio_and_bad_graphs():
         OnnxFeatureExtractor(b"not an onnx graph", config=FeatureConfig.paper())
     with pytest.raises(ModelError, match="compute_dtype"):
         build_feature_graph(FeatureConfig.paper(), compute_dtype="float16")
+
+
+# -- streaming -------------------------------------------------------------------------------------
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from mouthpiece.features.streaming import NumpyStatic, OnnxStatic, StreamingFeatures  # noqa: E402
+
+STREAM_CONFIGS = {"paper": FeatureConfig.paper(), "rich": FeatureConfig.rich(), "c0_delta2": CONFIGS["c0_delta2"]}
+
+
+def stream_signal(n: int = 5000, seed: int = 3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / SR
+    return (0.3 * np.sin(2 * np.pi * 300 * t * (1 + t)) + 0.05 * rng.standard_normal(n)).astype(np.float32)
+
+
+def push_in_chunks(stream: StreamingFeatures, y: np.ndarray, sizes: list[int]) -> np.ndarray:
+    stream.reset()
+    out, i, k = [], 0, 0
+    while i < y.size:
+        size = sizes[k % len(sizes)]
+        k += 1
+        out.append(stream.push(y[i : i + size]))
+        i += size
+    out.append(stream.flush())
+    return np.concatenate(out)
+
+
+@pytest.fixture(scope="module")
+def backends():
+    return {name: {"numpy": NumpyStatic(c), "onnx": OnnxStatic(c)} for name, c in STREAM_CONFIGS.items()}
+
+
+@pytest.mark.parametrize("config_name", sorted(STREAM_CONFIGS))
+@pytest.mark.parametrize("backend", ["numpy", "onnx"])
+def test_streaming_whole_signal_matches_librosa(backends, config_name, backend):
+    config = STREAM_CONFIGS[config_name]
+    y = stream_signal()
+    stream = StreamingFeatures(config, backend=backends[config_name][backend])
+    out = stream.process(y)
+    ref = mfcc(y, SR, config)
+    assert out.shape == ref.shape
+    assert np.abs(out - ref).max() <= TOL
+    assert stream.frames_emitted == ref.shape[0]
+
+
+chunk_sizes = st.lists(st.one_of(st.integers(1, 7), st.integers(8, 400), st.integers(401, 20000)), min_size=1, max_size=12)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(sizes=chunk_sizes, n=st.integers(160, 4000), config_name=st.sampled_from(sorted(STREAM_CONFIGS)))
+def test_numpy_streaming_is_exactly_chunking_invariant(backends, sizes, n, config_name):
+    config = STREAM_CONFIGS[config_name]
+    y = stream_signal(n)
+    stream = StreamingFeatures(config, backend=backends[config_name]["numpy"])
+    whole = stream.process(y)
+    chunked = push_in_chunks(stream, y, sizes)
+    np.testing.assert_array_equal(chunked, whole)
+    assert np.abs(whole - mfcc(y, SR, config)).max() <= TOL
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(sizes=chunk_sizes, n=st.integers(160, 3000), config_name=st.sampled_from(["paper", "c0_delta2"]))
+def test_onnx_streaming_is_exactly_chunking_invariant(backends, sizes, n, config_name):
+    config = STREAM_CONFIGS[config_name]
+    y = stream_signal(n, seed=n)
+    stream = StreamingFeatures(config, backend=backends[config_name]["onnx"])
+    whole = stream.process(y)
+    np.testing.assert_array_equal(push_in_chunks(stream, y, sizes), whole)
+    assert np.abs(whole - mfcc(y, SR, config)).max() <= TOL
+
+
+def test_onnx_streaming_equals_the_offline_graph(backends, extractors):
+    y = stream_signal(16000, seed=11)
+    stream = StreamingFeatures(CONFIGS["rich"], backend=backends["rich"]["onnx"])
+    streamed = push_in_chunks(stream, y, [160])
+    offline = extractors["rich"](y)
+    # float64 inside both; batch-size-dependent GEMM rounding may flip the last float32 bit at most.
+    np.testing.assert_allclose(streamed, offline, rtol=2e-7, atol=1e-6)
+
+
+def test_frames_become_final_with_the_declared_lookahead(backends):
+    config = FeatureConfig.rich()  # deltas: look-ahead 256 + 2 * 160 samples
+    stream = StreamingFeatures(config, backend=backends["rich"]["numpy"])
+    assert stream.lookahead_samples == 256 + 2 * 160
+    y = stream_signal(4000)
+    got = 0
+    for i in range(y.size):
+        got += stream.push(y[i : i + 1]).shape[0]
+        received = i + 1
+        # Frame t is out exactly when samples up to t*hop + lookahead (exclusive) are in.
+        expected = max(0, (received - stream.lookahead_samples) // config.hop_length + 1)
+        assert got == expected == stream.frames_emitted, received
+    assert stream.centre_samples(3, 2).tolist() == [480, 640]
+
+
+def test_stream_accepts_int16_and_refuses_misuse(backends):
+    config = FeatureConfig.paper()
+    stream = StreamingFeatures(config, backend=backends["paper"]["numpy"])
+    y = stream_signal(3000)
+    pcm = (y * 32767).astype(np.int16)
+    out = np.concatenate([stream.push(pcm[:1234]), stream.push(pcm[1234:]), stream.flush()])
+    np.testing.assert_allclose(out, mfcc(pcm, SR, config), atol=TOL)
+    with pytest.raises(InputError, match="flushed"):
+        stream.push(pcm)
+    stream.reset()
+    assert stream.push(np.zeros(0, np.float32)).shape == (0, 4)
+    with pytest.raises(AudioError, match="1-D"):
+        stream.push(np.zeros((10, 2), np.float32))
+    with pytest.raises(AudioError, match="non-finite"):
+        stream.push(np.array([0.0, np.inf], np.float32))
+    with pytest.raises(InputError, match="backend must be"):
+        StreamingFeatures(config, backend="cuda")
+    with pytest.raises(InputError, match="different FeatureConfig"):
+        StreamingFeatures(config, backend=backends["rich"]["numpy"])
+    assert StreamingFeatures(config, backend="numpy").flush().shape == (0, 4)
