@@ -132,7 +132,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     train_corpus = args.train_corpus or bundle.manifest.get("training", {}).get("corpus")
     if train_corpus and Path(train_corpus).is_dir():
         train = load_corpus_observations(train_corpus, config, bundle.fap_ids)
-        results["baselines"] = {k: v for k, v in evaluate_baselines(train, test).items()}
+        results["baselines"] = evaluate_baselines(train, test, sigma_frames=options.sigma_frames)
         results["baselines_trained_on"] = str(train_corpus)
     else:
         results["baselines"] = {}
@@ -166,6 +166,14 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from .bundle import inspect_bundle
 
     print(json.dumps(inspect_bundle(Path(args.bundle)), indent=2))
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from .eval.report import run_experiments
+
+    run_experiments(args.corpus, args.output, quick=args.quick, log=lambda m: print(m, file=sys.stderr))
+    print(f"results written to {Path(args.output) / 'results.md'}")
     return 0
 
 
@@ -224,6 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="show a bundle's manifest and checks")
     p.add_argument("bundle")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("experiment", help="the paper's experiments (Tables 3-8) on a corpus -> results.md + plots")
+    p.add_argument("--corpus", required=True)
+    p.add_argument("-o", "--output", default="docs", help="folder for results.md, results.json and PNG plots")
+    p.add_argument("--quick", action="store_true", help="fewer iterations and settings")
+    p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("serve", help="run the HTTP/WebSocket server")
     p.add_argument("--host", default=None)

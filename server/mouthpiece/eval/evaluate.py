@@ -8,7 +8,7 @@ import numpy as np
 
 from ..corpus import Observations
 from ..hmm import AudioVisualMap
-from ..synth import SynthesisOptions, synthesize_visual
+from ..synth import SynthesisOptions, smooth, synthesize_visual
 from .baselines import BASELINES
 from .metrics import pooled, score
 
@@ -29,14 +29,18 @@ def evaluate_hmm(avmap: AudioVisualMap, observations: Sequence[Observations], op
 
 
 def evaluate_baselines(
-    train: Sequence[Observations], test: Sequence[Observations], names: Sequence[str] = tuple(BASELINES)
+    train: Sequence[Observations],
+    test: Sequence[Observations],
+    names: Sequence[str] = tuple(BASELINES),
+    sigma_frames: float = 0.0,
 ) -> dict:
-    """Fit each frame-wise baseline on ``train`` and score it on ``test``."""
+    """Fit each frame-wise baseline on ``train`` and score it on ``test`` (smoothed like the HMM
+    output when ``sigma_frames`` > 0, so that only the mappings differ)."""
     audio = np.vstack([o.audio for o in train])
     visual = np.vstack([o.visual for o in train])
     results = {}
     for name in names:
         model = BASELINES[name]().fit(audio, visual)
-        predictions = [model.predict(o.audio) for o in test]
+        predictions = [smooth(model.predict(o.audio), sigma_frames) for o in test]
         results[name] = evaluate_predictions(test, predictions, test[0].fap_ids)
     return results
