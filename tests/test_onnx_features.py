@@ -288,3 +288,11 @@ def test_stream_accepts_int16_and_refuses_misuse(backends):
     with pytest.raises(InputError, match="different FeatureConfig"):
         StreamingFeatures(config, backend=backends["rich"]["numpy"])
     assert StreamingFeatures(config, backend="numpy").flush().shape == (0, 4)
+
+
+@pytest.mark.parametrize("signal_name", ["tone_3k_full_scale", "clipped", "near_floor_tone", "white_noise"])
+def test_fft_variant_of_the_graph_matches_librosa(signal_name):
+    config = FeatureConfig.rich()
+    y = generated_signals()[signal_name]
+    out = OnnxFeatureExtractor(build_feature_graph(config, dft="fft").SerializeToString())(y)
+    assert np.abs(out - mfcc(y, SR, config)).max() <= TOL

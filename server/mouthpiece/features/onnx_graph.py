@@ -6,6 +6,7 @@ The graph computes exactly what :mod:`mouthpiece.features.reference` computes wi
       -> zero-pad n_fft // 2 both sides (``center=True``, ``pad_mode="constant"``)
       -> frames (n_frames, win_length): only the non-zero part of the centred Hann window
       -> one MatMul with a constant [w·cos | w·sin] DFT kernel -> power |X_k|^2
+         (or, ``dft="fft"``, window then the ONNX DFT op; the streaming frames graph's default)
       -> one MatMul with [librosa mel filters | Parseval energy weights]
       -> 10 log10(max(x, 10^(db_floor/10)))
       -> one MatMul with [DCT-II ortho rows kept | energy pass-through]   = static features
@@ -168,14 +169,28 @@ class _Builder:
         return out
 
 
-def _static_from_frames(b: _Builder, frames: str, config: FeatureConfig) -> str:
-    """frames ``(T, win_length)`` in the compute dtype -> static features ``(T, n_static)``."""
+def _power(b: _Builder, frames: str, config: FeatureConfig, dft: str) -> str:
+    """frames -> one-sided power spectrum ``(T, n_bins)``.
+
+    ``dft="matmul"``: frames are the window region ``(T, win_length)``; one MatMul with the windowed
+    [cos | sin] kernel.  ``dft="fft"``: frames are ``(T, n_fft)``; window, then the ONNX DFT op.
+    """
     n_bins = config.n_fft // 2 + 1
+    if dft == "fft":
+        windowed = b.op("Mul", [frames, b.real("window", padded_window(config))], "windowed")
+        spec = b.op("DFT", [b.op("Unsqueeze", [windowed, b.i64("ax", [-1])], "windowed3")], "spec", onesided=1, axis=1)
+        sq = b.op("Mul", [spec, spec], "spec_sq")
+        return b.op("ReduceSum", [sq, b.i64("ax", [-1])], "power", keepdims=0)
     spec = b.op("MatMul", [frames, b.real("dft_kernel", dft_kernel(config))], "spec")
     sq = b.op("Mul", [spec, spec], "spec_sq")
     re2 = b.op("Slice", [sq, b.i64("s0", [0]), b.i64("s1", [n_bins]), b.i64("ax", [1])], "re2")
     im2 = b.op("Slice", [sq, b.i64("s0", [n_bins]), b.i64("s1", [2 * n_bins]), b.i64("ax", [1])], "im2")
-    power = b.op("Add", [re2, im2], "power")
+    return b.op("Add", [re2, im2], "power")
+
+
+def _static_from_frames(b: _Builder, frames: str, config: FeatureConfig, dft: str = "matmul") -> str:
+    """frames (see :func:`_power`) in the compute dtype -> static features ``(T, n_static)``."""
+    power = _power(b, frames, config, dft)
     bands = b.op("MatMul", [power, b.real("band_kernel", band_kernel(config))], "bands")
     floored = b.op("Max", [bands, b.real("amin", 10.0 ** (config.db_floor / 10.0))], "floored")
     log_bands = b.op("Log", [floored], "ln_bands")
@@ -226,17 +241,19 @@ def _config_json(config: FeatureConfig) -> str:
     return json.dumps(config.to_dict(), sort_keys=True)
 
 
-def build_feature_graph(config: FeatureConfig, *, compute_dtype: ComputeDtype = "float64") -> onnx.ModelProto:
+def build_feature_graph(
+    config: FeatureConfig, *, compute_dtype: ComputeDtype = "float64", dft: str = "matmul"
+) -> onnx.ModelProto:
     """The offline graph: ``pcm`` float32 ``(n_samples,)`` at ``config.sr`` -> ``features`` float32
     ``(n_frames, config.n_features)`` with ``n_frames = 1 + n_samples // hop_length`` (even ``n_fft``).
 
-    Any ``n_samples >= 1`` is accepted; the graph does not resample.
+    Any ``n_samples >= 1`` is accepted; the graph does not resample.  ``dft``: "matmul" (one GEMM
+    over all frames; fastest offline) or "fft" (the DFT op).
     """
-    if compute_dtype not in _ONNX_DTYPE:
-        raise ModelError(f"compute_dtype must be 'float64' or 'float32', got {compute_dtype!r}")
+    _check_options(compute_dtype, dft)
     b = _Builder(compute_dtype)
     pad = config.n_fft // 2
-    offset, length = window_region(config)
+    offset, length = window_region(config) if dft == "matmul" else (0, config.n_fft)
 
     x = b.op("Cast", [PCM_INPUT], "pcm_cast", to=b.onnx_dtype)
     padded = b.op("Pad", [x, b.i64("pads", [pad, pad])], "padded", mode="constant")
@@ -251,7 +268,7 @@ def build_feature_graph(config: FeatureConfig, *, compute_dtype: ComputeDtype = 
     index = b.op("Add", [starts, taps], "frame_index")
     frames = b.op("Gather", [padded, index], "frames", axis=0)
 
-    static = _static_from_frames(b, frames, config)
+    static = _static_from_frames(b, frames, config, dft)
     feats = _deltas(b, static, n_frames, config)
     b.op("Cast", [feats], out=FEATURES_OUTPUT, to=TensorProto.FLOAT)
 
@@ -260,20 +277,32 @@ def build_feature_graph(config: FeatureConfig, *, compute_dtype: ComputeDtype = 
     return _model(b, inputs, outputs, "PCM -> audio features (mouthpiece FeatureConfig)", config, compute_dtype)
 
 
-def build_frames_graph(config: FeatureConfig, *, compute_dtype: ComputeDtype = "float64") -> onnx.ModelProto:
+def build_frames_graph(
+    config: FeatureConfig, *, compute_dtype: ComputeDtype = "float64", dft: str = "fft"
+) -> onnx.ModelProto:
     """The streaming graph: ``frames`` float32 ``(k, n_fft)`` (already centred/padded) -> ``static``
-    ``(k, n_static)`` in the compute dtype (deltas are added by the caller)."""
-    if compute_dtype not in _ONNX_DTYPE:
-        raise ModelError(f"compute_dtype must be 'float64' or 'float32', got {compute_dtype!r}")
+    ``(k, n_static)`` in the compute dtype (deltas are added by the caller).
+
+    ``dft="fft"`` by default: for one frame per run the DFT op costs ~70 us against ~280 us for the
+    float64 (400 x 514) MatMul kernel, with the same accuracy (~1e-15 relative in float64)."""
+    _check_options(compute_dtype, dft)
     b = _Builder(compute_dtype)
     offset, length = window_region(config)
     x = b.op("Cast", [FRAMES_INPUT], "frames_cast", to=b.onnx_dtype)
-    region = b.op("Slice", [x, b.i64("s0", [offset]), b.i64("s1", [offset + length]), b.i64("ax", [1])], "region")
-    static = _static_from_frames(b, region, config)
+    if dft == "matmul":
+        x = b.op("Slice", [x, b.i64("s0", [offset]), b.i64("s1", [offset + length]), b.i64("ax", [1])], "region")
+    static = _static_from_frames(b, x, config, dft)
     b.op("Identity", [static], out=STATIC_OUTPUT)
     inputs = [helper.make_tensor_value_info(FRAMES_INPUT, TensorProto.FLOAT, ["k", config.n_fft])]
     outputs = [helper.make_tensor_value_info(STATIC_OUTPUT, b.onnx_dtype, ["k", config.n_static])]
     return _model(b, inputs, outputs, "frames -> static audio features (mouthpiece FeatureConfig)", config, compute_dtype)
+
+
+def _check_options(compute_dtype: str, dft: str) -> None:
+    if compute_dtype not in _ONNX_DTYPE:
+        raise ModelError(f"compute_dtype must be 'float64' or 'float32', got {compute_dtype!r}")
+    if dft not in ("matmul", "fft"):
+        raise ModelError(f"dft must be 'matmul' or 'fft', got {dft!r}")
 
 
 def model_bytes(model: onnx.ModelProto) -> bytes:
