@@ -57,7 +57,7 @@ STABLE_LANDMARKS: tuple[int, ...] = (
     33, 133, 362, 263,  # eye corners
     234, 454, 127, 356, 93, 323,  # cheekbones / temples (face outline above the jaw)
 )
-MARKERLESS_FAPS: tuple[int, ...] = (51, 52, 59, 60, 3, 4, 5, 53, 54)
+MARKERLESS_FAPS: tuple[int, ...] = (51, 52, 59, 60, 53, 54, 3, 4, 5)
 
 NeutralChoice = str | int  # "first", "most-closed", or a frame index
 

@@ -1,0 +1,481 @@
+"""Building a training corpus from recordings: videos (MediaPipe or marker tracking) and EMA.
+
+``build_corpus(sources, out_dir)`` walks files and folders and writes, per utterance, the corpus
+layout the trainer reads (``mouthpiece.corpus``):
+
+* ``NAME.wav`` -- the audio, mono, at its native rate (the trainer resamples to the model's);
+* ``NAME.fap.csv`` -- ``time_s,fap51,fap52,fap59,fap60,...`` in FAPU at the *video* frame rate
+  (EMA: the coil rate); the trainer resamples it to the audio feature rate;
+* ``NAME.json`` -- ``{"speaker", "language", "style", "source", "fps", "fapu", "frames",
+  "frames_lost", ...}``;
+
+and ``corpus.json``, the summary (speakers, minutes, frames tracked and lost, failures with
+their reasons).  Bad input never stops the build: a file with no face, no audio track, an
+unreadable file is listed as a failure with a clear message; an audio/video length mismatch is
+trimmed to the shorter and reported; a face lost for longer than ``max_gap_s`` splits the
+utterance into its tracked parts (``NAME.p1``, ``NAME.p2``, ...), parts shorter than
+``min_segment_s`` are dropped and counted as lost.
+
+Sources recognised: ``.mpg .mp4 .avi .mov .mkv .webm`` (video with audio), ``.mat`` (Haskins
+EMA), ``.ema`` (MOCHA EMA, with the ``.wav`` beside it).  Speaker ids come from the naming of
+the data in ``../shared/data`` (see ``speaker_id``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, MouthpieceError
+from ..faps import PAPER_FAPS, Fapu, fap_values, write_fap_csv
+from ..features import save_wav
+
+VIDEO_SUFFIXES = (".mpg", ".mpeg", ".mp4", ".avi", ".mov", ".mkv", ".webm")
+EMA_SUFFIXES = (".mat", ".ema")
+MARKER_FAPS: tuple[int, ...] = (51, 52, 59, 60, 53, 54)
+
+Log = Callable[[str], None]
+
+
+@dataclass
+class UtteranceRecord:
+    """One utterance written to the corpus."""
+
+    name: str
+    source: str
+    speaker: str
+    seconds: float
+    frames: int
+    frames_lost: int
+    fps: float
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class CorpusSummary:
+    """What a build produced: utterances, totals per speaker, failures with reasons."""
+
+    out_dir: str
+    tracker: str
+    utterances: list[UtteranceRecord] = field(default_factory=list)
+    failures: list[dict] = field(default_factory=list)  # {"source": path, "reason": message}
+    warnings: list[dict] = field(default_factory=list)  # {"source": path, "warning": message}
+    frames_total: int = 0  # every frame read (before trimming), lost ones included
+    frames_lost: int = 0  # no face / no markers / dropped short parts
+
+    @property
+    def frames_tracked(self) -> int:
+        return self.frames_total - self.frames_lost
+
+    @property
+    def minutes(self) -> float:
+        return sum(u.seconds for u in self.utterances) / 60.0
+
+    @property
+    def speakers(self) -> dict[str, float]:
+        """Minutes per speaker."""
+        out: dict[str, float] = {}
+        for u in self.utterances:
+            out[u.speaker] = out.get(u.speaker, 0.0) + u.seconds / 60.0
+        return {k: round(v, 3) for k, v in sorted(out.items())}
+
+    def to_dict(self) -> dict:
+        return {
+            "out_dir": self.out_dir,
+            "tracker": self.tracker,
+            "utterances": len(self.utterances),
+            "minutes": round(self.minutes, 3),
+            "speakers": self.speakers,
+            "sources": dict(Counter(u.source for u in self.utterances)),
+            "frames": self.frames_total,
+            "frames_tracked": self.frames_tracked,
+            "frames_lost": self.frames_lost,
+            "failures": self.failures,
+            "warnings": self.warnings,
+            "items": [asdict(u) for u in self.utterances],
+        }
+
+    def format(self) -> str:
+        lines = [
+            f"corpus {self.out_dir}: {len(self.utterances)} utterances, {self.minutes:.2f} min, "
+            f"{len(self.speakers)} speakers (tracker: {self.tracker})",
+            f"frames: {self.frames_total} read, {self.frames_tracked} tracked, {self.frames_lost} lost",
+            "speakers (minutes): " + ", ".join(f"{k} {v:.2f}" for k, v in self.speakers.items()),
+        ]
+        for w in self.warnings:
+            lines.append(f"warning: {w['source']}: {w['warning']}")
+        for f in self.failures:
+            lines.append(f"FAILED: {f['source']}: {f['reason']}")
+        return "\n".join(lines)
+
+
+# -- discovery and naming --------------------------------------------------------------------------
+
+def discover(sources: Iterable[str | Path]) -> tuple[list[Path], list[dict]]:
+    """Recordings under ``sources`` (files or folders, recursively), sorted; and missing sources."""
+    found: list[Path] = []
+    missing: list[dict] = []
+    for source in sources:
+        source = Path(source)
+        if source.is_dir():
+            candidates = sorted(p for p in source.rglob("*") if p.is_file())
+        elif source.is_file():
+            candidates = [source]
+        else:
+            missing.append({"source": str(source), "reason": "no such file or folder"})
+            continue
+        for path in candidates:
+            suffix = path.suffix.lower()
+            if suffix in VIDEO_SUFFIXES or suffix in EMA_SUFFIXES:
+                found.append(path)
+            elif source.is_file():
+                missing.append({"source": str(path), "reason": f"unknown recording type {suffix or '(none)'}"})
+    unique = sorted(dict.fromkeys(p.resolve() for p in found))
+    return unique, missing
+
+
+def dataset_of(path: Path) -> str:
+    """The data set a file belongs to: its folder name (``grid``, ``styletalk``, ``haskins``, ...)."""
+    return path.parent.name or "data"
+
+
+def speaker_id(path: Path) -> str:
+    """Speaker of a recording, from the naming of each data set.
+
+    GRID: one speaker per folder (``grid``); styletalk: the file name up to the first ``_``
+    (``Obama_clip1`` -> ``obama``, ``KristiNoem`` -> ``kristinoem``); VoxCeleb2 / LRS2: one
+    speaker per file id (``voxceleb2_00002``); Haskins / MOCHA: the speaker code
+    (``F01``, ``M01``, ``fsew0``); anything else: the folder name.
+    """
+    dataset = dataset_of(path).lower()
+    stem = path.stem
+    if dataset == "grid":
+        return "grid"
+    if dataset == "styletalk":
+        return stem.split("_")[0].lower()
+    if dataset in ("voxceleb2", "lrs2", "lrs3", "voxceleb"):
+        return f"{dataset}_{stem}"
+    if dataset in ("haskins", "mocha") or path.suffix.lower() in EMA_SUFFIXES:
+        return stem.split("_")[0]
+    return dataset_of(path)
+
+
+def utterance_name(path: Path) -> str:
+    return f"{dataset_of(path)}_{path.stem}"
+
+
+# -- per-recording processing ----------------------------------------------------------------------
+
+@dataclass
+class Tracked:
+    """A recording reduced to what the corpus stores: FAPs at ``fps`` and its audio."""
+
+    faps: np.ndarray  # (n_frames, k) FAPU, NaN in long gaps
+    fap_ids: tuple[int, ...]
+    fps: float
+    audio: np.ndarray
+    sr: int
+    fapu: Fapu
+    fapu_unit: str  # "px" or "mm"
+    neutral: int
+    frames_read: int
+    frames_lost: int
+    meta: dict = field(default_factory=dict)
+
+
+def _track_video(path: Path, tracker: str, fap_ids: Sequence[int] | None, neutral, max_gap_s: float) -> Tracked:
+    from .reader import align_audio, probe, read_audio
+
+    info = probe(path)  # InputError: unreadable / no video stream
+    if not info.has_audio:
+        raise InputError(f"{path} has no audio track")
+    y, sr, audio_start = read_audio(path)
+    if tracker == "mediapipe":
+        from .mediapipe_tracker import MARKERLESS_FAPS, run_worker, landmarks_to_faps
+
+        raw = run_worker(path)
+        result = landmarks_to_faps(raw, tuple(fap_ids or MARKERLESS_FAPS), neutral=neutral, max_gap_s=max_gap_s)
+        video_start = float(raw.times[0]) if len(raw.times) else 0.0
+        fps = raw.fps or info.fps
+        out = Tracked(result.faps, result.fap_ids, fps, y, sr, result.fapu, "px", result.neutral,
+                      result.frames, result.frames_lost, {"long_gaps": result.long_gaps})
+    elif tracker == "markers":
+        out, video_start = _track_markers(path, tuple(fap_ids or MARKER_FAPS), neutral, max_gap_s, y, sr)
+    else:
+        raise InputError(f"tracker must be 'mediapipe' or 'markers', got {tracker!r}")
+    out.audio = align_audio(y, sr, audio_start, video_start)
+    return out
+
+
+def _track_markers(path: Path, fap_ids: tuple[int, ...], neutral, max_gap_s: float, y: np.ndarray, sr: int):
+    from .markers import MARKER_POINTS, marker_fapu, track_markers
+    from .mediapipe_tracker import fill_short_gaps
+    from .reader import iter_frames, probe
+
+    info = probe(path)
+    times: list[float] = []
+
+    def frames():
+        for t, image in iter_frames(path, gray=True):
+            times.append(t)
+            yield image
+
+    tracks = track_markers(frames())
+    stacked = np.stack([tracks[p] for p in MARKER_POINTS], axis=1)  # (n, 4, 2)
+    lost = ~np.all(np.isfinite(stacked), axis=(1, 2))
+    if lost.all():
+        raise InputError(f"{path}: no frame shows four markers")
+    filled, long_gaps = fill_short_gaps(stacked, info.fps, max_gap_s)
+    tracks = {p: filled[:, j] for j, p in enumerate(MARKER_POINTS)}
+    found = np.flatnonzero(np.all(np.isfinite(filled), axis=(1, 2)))
+    if neutral == "first":
+        index = int(found[0])
+    elif neutral == "most-closed":
+        gap = tracks["8.2"][:, 1] - tracks["8.1"][:, 1]
+        index = int(found[np.argmin(gap[found])])
+    else:
+        index = int(neutral)
+    fapu = marker_fapu(tracks, index)
+    faps = fap_values(tracks, fapu, fap_ids, neutral=index, y_down=True)
+    out = Tracked(faps, fap_ids, info.fps, y, sr, fapu, "px", index, len(lost), int(lost.sum()),
+                  {"long_gaps": long_gaps, "mns0": "0.6 x MW0 (no nose marker)"})
+    return out, (times[0] if times else 0.0)
+
+
+def _track_ema(path: Path, fap_ids: Sequence[int] | None, neutral) -> Tracked:
+    from .ema import EMA_FAPU, ema_faps, read_haskins, read_mocha
+
+    rec = read_haskins(path) if path.suffix.lower() == ".mat" else read_mocha(path)
+    if neutral == "first":
+        index = 0
+    elif neutral == "most-closed":
+        gap = rec.tracks["8.1"][:, 1] - rec.tracks["8.2"][:, 1]
+        index = int(np.argmin(gap))
+    else:
+        index = int(neutral)
+        if not 0 <= index < rec.n_frames:
+            raise InputError(f"neutral frame {index} outside 0..{rec.n_frames - 1}")
+    faps = ema_faps(rec, neutral=index)
+    ids = rec.fap_ids
+    if fap_ids is not None:
+        keep = [i for i in fap_ids if i in ids]
+        if not keep:
+            raise InputError(f"{path}: the coils support FAPs {list(ids)}, none of the requested {list(fap_ids)}")
+        faps, ids = faps[:, [ids.index(i) for i in keep]], tuple(keep)
+    return Tracked(faps, ids, rec.rate, rec.audio, rec.sr, EMA_FAPU, "mm", index, rec.n_frames, 0,
+                   {**rec.meta, "fapu_note": "nominal MNS0 30 mm, MW0 50 mm (no nostril coil)"})
+
+
+def av_lag(faps: np.ndarray, fap_ids: Sequence[int], audio: np.ndarray, sr: int, fps: float,
+           max_lag_s: float = 0.2) -> tuple[float, float] | None:
+    """Audio/lip sync: the lag (s, positive = audio later than the lips) that maximises the
+    correlation of lip opening (-(FAP 51 + FAP 52)) with the audio log energy, and that r."""
+    if 51 not in fap_ids or 52 not in fap_ids:
+        return None
+    opening = -(faps[:, list(fap_ids).index(51)] + faps[:, list(fap_ids).index(52)])
+    hop = sr / fps
+    n = min(len(opening), int(len(audio) / hop))
+    if n < 10:
+        return None
+    energy = np.array([np.log(np.mean(audio[int(k * hop): int((k + 1) * hop)] ** 2) + 1e-8) for k in range(n)])
+    opening = opening[:n]
+    ok = np.isfinite(opening)
+    best = (0.0, -np.inf)
+    max_lag = int(round(max_lag_s * fps))
+    for lag in range(-max_lag, max_lag + 1):
+        a = opening[max(0, -lag): n - max(0, lag)]
+        b = energy[max(0, lag): n - max(0, -lag)]
+        m = ok[max(0, -lag): n - max(0, lag)]
+        if m.sum() < 10 or np.std(a[m]) == 0 or np.std(b[m]) == 0:
+            continue
+        r = float(np.corrcoef(a[m], b[m])[0, 1])
+        if r > best[1]:
+            best = (lag / fps, r)
+    return best if np.isfinite(best[1]) else None
+
+
+def _segments(valid: np.ndarray) -> list[tuple[int, int]]:
+    edges = np.diff(np.concatenate([[0], valid.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
+def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: CorpusSummary, *,
+                     source: str, length_tolerance_s: float, min_segment_s: float) -> None:
+    name, speaker = utterance_name(path), speaker_id(path)
+    warnings: list[str] = []
+    fps, sr = tracked.fps, tracked.sr
+    video_s, audio_s = len(tracked.faps) / fps, len(tracked.audio) / sr
+    if abs(video_s - audio_s) > length_tolerance_s:
+        warnings.append(f"audio lasts {audio_s:.3f} s, {'video' if source == 'video' else 'EMA'} "
+                        f"{video_s:.3f} s: trimmed to the shorter")
+    n_frames = min(len(tracked.faps), int(round(audio_s * fps)))
+    faps = tracked.faps[:n_frames]
+    audio = tracked.audio[: min(len(tracked.audio), int(round(n_frames / fps * sr)))]
+    lost = tracked.frames_lost
+    for start, stop in tracked.meta.get("long_gaps", []):
+        warnings.append(f"face lost for {(stop - start) / fps:.2f} s (frames {start}-{stop - 1}): not interpolated")
+    parts = _segments(np.all(np.isfinite(faps), axis=1))
+    kept = [(a, b) for a, b in parts if (b - a) / fps >= min_segment_s]
+    dropped = sum(b - a for a, b in parts if (a, b) not in kept)
+    if dropped:
+        warnings.append(f"{dropped} tracked frames in parts shorter than {min_segment_s} s dropped")
+        lost += dropped
+    summary.frames_total += tracked.frames_read
+    summary.frames_lost += lost
+    if not kept:
+        raise InputError(f"{path}: no tracked stretch of at least {min_segment_s} s "
+                         f"({tracked.frames_lost} of {tracked.frames_read} frames lost)")
+    whole = len(kept) == 1 and kept[0] == (0, n_frames)
+    for k, (a, b) in enumerate(kept, start=1):
+        part_name = name if whole else f"{name}.p{k}"
+        seg_faps = faps[a:b]
+        seg_audio = audio[int(round(a / fps * sr)): int(round(b / fps * sr))]
+        lag = av_lag(seg_faps, tracked.fap_ids, seg_audio, sr, fps)
+        meta = {
+            "speaker": speaker,
+            "language": "en",
+            "style": "speaking",
+            "source": str(path),
+            "dataset": dataset_of(path),
+            "tracker": source if source != "video" else summary.tracker,
+            "fps": fps,
+            "fap_ids": list(tracked.fap_ids),
+            "fapu": {"mns0": tracked.fapu.mns0, "mw0": tracked.fapu.mw0, "unit": tracked.fapu_unit},
+            "neutral_frame": tracked.neutral,
+            "frames": int(b - a),
+            "frames_lost": int(lost if whole else 0),
+            "start_s": a / fps,
+            "av_lag_s": None if lag is None else round(lag[0], 3),
+            "av_r": None if lag is None else round(lag[1], 3),
+            "warnings": warnings,
+        }
+        meta.update({k2: v for k2, v in tracked.meta.items() if k2 not in ("long_gaps",) and k2 not in meta})
+        save_wav(out_dir / f"{part_name}.wav", seg_audio, sr)
+        write_fap_csv(out_dir / f"{part_name}.fap.csv", seg_faps, tracked.fap_ids, fps)
+        (out_dir / f"{part_name}.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+        summary.utterances.append(UtteranceRecord(part_name, dataset_of(path), speaker, len(seg_audio) / sr,
+                                                  int(b - a), meta["frames_lost"], fps, warnings))
+    for w in warnings:
+        summary.warnings.append({"source": str(path), "warning": w})
+
+
+def build_corpus(
+    sources: Sequence[str | Path],
+    out_dir: str | Path,
+    *,
+    tracker: str = "mediapipe",
+    fap_ids: Sequence[int] | None = None,
+    neutral: str | int = "first",
+    max_gap_s: float = 0.2,
+    min_segment_s: float = 1.0,
+    length_tolerance_s: float = 0.1,
+    log: Log | None = None,
+) -> CorpusSummary:
+    """Turn recordings into a corpus folder (see the module note); returns and writes the summary.
+
+    tracker : "mediapipe" (markerless; needs .venv-capture) or "markers" (the paper's markers).
+    fap_ids : FAPs to emit; default: all the tracker supports (MediaPipe 51 52 59 60 53 54 3 4 5,
+        markers 51 52 59 60 53 54; EMA what its coils support).
+    neutral : "first" (paper), "most-closed", or a frame index.
+    """
+    if tracker not in ("mediapipe", "markers"):
+        raise InputError(f"tracker must be 'mediapipe' or 'markers', got {tracker!r}")
+    if not (neutral in ("first", "most-closed") or (isinstance(neutral, int) and neutral >= 0)):
+        raise InputError(f"neutral must be 'first', 'most-closed' or a frame index >= 0, got {neutral!r}")
+    if fap_ids is not None:
+        from ..faps import fap as _check_fap
+
+        for i in fap_ids:
+            _check_fap(i)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log = log or (lambda message: None)
+    paths, missing = discover(sources)
+    summary = CorpusSummary(out_dir=str(out_dir), tracker=tracker, failures=list(missing))
+    if not paths and not missing:
+        summary.failures.append({"source": ", ".join(map(str, sources)), "reason": "no recordings found"})
+    names = Counter(utterance_name(p) for p in paths)
+    for i, path in enumerate(paths, start=1):
+        started = time.perf_counter()
+        suffix = path.suffix.lower()
+        if names[utterance_name(path)] > 1:
+            summary.failures.append({"source": str(path), "reason": f"utterance name {utterance_name(path)} is not unique"})
+            continue
+        try:
+            if suffix in EMA_SUFFIXES:
+                tracked, kind = _track_ema(path, fap_ids, neutral), ("haskins" if suffix == ".mat" else "mocha")
+            else:
+                tracked, kind = _track_video(path, tracker, fap_ids, neutral, max_gap_s), "video"
+            _write_recording(path, tracked, out_dir, summary, source=kind,
+                             length_tolerance_s=length_tolerance_s, min_segment_s=min_segment_s)
+        except MouthpieceError as exc:
+            summary.failures.append({"source": str(path), "reason": str(exc)})
+            log(f"[{i}/{len(paths)}] {path.name}: FAILED: {exc}")
+            continue
+        except Exception as exc:  # noqa: BLE001 - one bad file must not stop the corpus
+            summary.failures.append({"source": str(path), "reason": f"{type(exc).__name__}: {exc}"})
+            log(f"[{i}/{len(paths)}] {path.name}: FAILED ({type(exc).__name__}): {exc}")
+            continue
+        log(f"[{i}/{len(paths)}] {path.name}: ok ({time.perf_counter() - started:.1f} s)")
+    (out_dir / "corpus.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n", encoding="utf-8")
+    return summary
+
+
+# -- command line ------------------------------------------------------------------------------------
+
+def _neutral_arg(text: str) -> str | int:
+    if text in ("first", "most-closed"):
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"neutral must be 'first', 'most-closed' or a frame index, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"neutral frame index must be >= 0, got {value}")
+    return value
+
+
+def _faps_arg(text: str) -> list[int]:
+    try:
+        return [int(t) for t in text.replace(" ", "").split(",") if t]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"FAP ids must be comma-separated integers, got {text!r}") from None
+
+
+def add_corpus_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``corpus build SRC... -o CORPUS_DIR [--tracker ...]`` to a CLI's subparsers."""
+    corpus = subparsers.add_parser("corpus", help="build a training corpus from recordings")
+    actions = corpus.add_subparsers(dest="corpus_command", required=True)
+    p = actions.add_parser("build", help="videos (.mpg/.mp4...) and EMA (.mat/.ema) -> NAME.wav + NAME.fap.csv + NAME.json")
+    p.add_argument("sources", nargs="+", help="files or folders (searched recursively)")
+    p.add_argument("-o", "--output", required=True, help="corpus folder to write")
+    p.add_argument("--tracker", choices=["mediapipe", "markers"], default="mediapipe",
+                   help="mediapipe: markerless (needs `make -f mk/capture.mk capture-env`); markers: the paper's")
+    p.add_argument("--faps", type=_faps_arg, default=None, help="FAP ids to emit, e.g. 51,52,59,60 (default: all available)")
+    p.add_argument("--neutral", type=_neutral_arg, default="first", help="first (paper), most-closed, or a frame index")
+    p.add_argument("--max-gap", type=float, default=0.2, help="interpolate face losses up to this many seconds")
+    p.add_argument("--min-segment", type=float, default=1.0, help="drop tracked parts shorter than this (s)")
+    p.add_argument("--length-tolerance", type=float, default=0.1,
+                   help="report audio/video length differences above this (s); both are trimmed to the shorter")
+    p.set_defaults(func=cmd_corpus_build)
+    return p
+
+
+def cmd_corpus_build(args: argparse.Namespace) -> int:
+    """Handler of ``mouthpiece corpus build``: 0 when at least one utterance was built."""
+    summary = build_corpus(
+        args.sources, args.output, tracker=args.tracker, fap_ids=args.faps, neutral=args.neutral,
+        max_gap_s=args.max_gap, min_segment_s=args.min_segment, length_tolerance_s=args.length_tolerance,
+        log=lambda m: print(m, file=sys.stderr),
+    )
+    print(summary.format())
+    print(f"summary written to {Path(args.output) / 'corpus.json'}")
+    return 0 if summary.utterances else 1
