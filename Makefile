@@ -3,8 +3,9 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+CLIENT_STAMP := client/node_modules/.installed
 
-.PHONY: setup run test test-python clean
+.PHONY: setup client run test test-python test-client clean
 
 $(STAMP): server/requirements.lock server/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,17 +14,31 @@ $(STAMP): server/requirements.lock server/pyproject.toml
 	$(BIN)/pip install --quiet --no-deps -e server
 	touch $@
 
+$(CLIENT_STAMP): client/package.json client/package-lock.json
+	cd client && npm ci --no-audit --no-fund
+	touch $@
+
 setup: $(STAMP)
 
+## client: build the browser client into client/dist (served by the Python server)
+client: $(CLIENT_STAMP)
+	cd client && npm run build
+
 ## run: set up and start the product on the default model
-run: setup
-	$(BIN)/mouthpiece demo
+run: setup client
+	$(BIN)/mouthpiece serve
 
 ## test: set up and run all test suites
-test: setup test-python
+test: setup client capture-env test-python test-client
 
 test-python: setup
 	$(BIN)/python -m pytest tests
 
+test-client: $(CLIENT_STAMP)
+	cd client && npm test
+
 clean:
-	rm -rf $(VENV) client/node_modules client/dist
+	rm -rf $(VENV) $(CAPTURE_VENV) client/node_modules client/dist
+
+# The MediaPipe capture environment (its own venv: mediapipe pins numpy<2 and protobuf<5).
+include mk/capture.mk
