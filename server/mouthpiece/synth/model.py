@@ -11,6 +11,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ..errors import InputError
 from ..features import FeatureConfig
 from ..hmm import AudioVisualMap
 from .offline import SynthesisOptions
@@ -57,3 +58,21 @@ class SynthesisModel:
     @property
     def n_faps(self) -> int:
         return len(self.fap_ids)
+
+    @cached_property
+    def _feature_backends(self) -> dict:
+        return {}
+
+    def feature_backend(self, kind: str):
+        """The per-frame static-feature backend ("onnx" or "numpy"), built once and shared by streams."""
+        from ..features.streaming import NumpyStatic, OnnxStatic
+
+        backends = self._feature_backends
+        if kind not in backends:
+            if kind == "onnx":
+                backends[kind] = OnnxStatic(self.feature_config)
+            elif kind == "numpy":
+                backends[kind] = NumpyStatic(self.feature_config)
+            else:
+                raise InputError(f"feature backend must be 'onnx' or 'numpy', got {kind!r}")
+        return backends[kind]

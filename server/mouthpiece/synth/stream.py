@@ -91,7 +91,7 @@ class StreamSession:
             import soxr
 
             self._resampler = soxr.ResampleStream(self.input_rate, config.sr, 1, dtype="float32", quality="HQ")
-        self._features = StreamingFeatures(config, backend=backend, model_bytes=model.onnx_bytes) if backend == "onnx" else StreamingFeatures(config, backend=backend)
+        self._features = StreamingFeatures(config, backend=model.feature_backend(backend))
         if self.method == "viterbi":
             self._decoder = FixedLagViterbi(model.log_startprob, model.log_transmat, self.lag_frames)
         else:
