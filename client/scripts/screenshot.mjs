@@ -54,6 +54,7 @@ const faceClip = { x: 0, y: 0, width: 780, height: 760 };
 const neutral = await shot('?', 'neutral.png', faceClip);
 const open = await shot('?faps=51:60,52:-520,59:-40,60:-40,3:0', 'open-mouth.png', faceClip);
 await shot('?', 'page.png');
+if (process.env.SIDE) await shot('?yaw=1.2', 'side.png', faceClip);
 await browser.close();
 server.close();
 const differ = Buffer.compare(neutral, open) !== 0;

@@ -77,10 +77,10 @@ export function defaultInfluences(mesh: FaceMesh, fapu: Fapu): InfluenceSpec[] {
   const lowerLipHeight = Y('2.3') - Y('8.2');
   const lipToNose = Y('9.15') - Y('8.1');
   const chinToCorners = (Y('8.3') + Y('8.4')) / 2 - Y('2.1');
-  const mid = (fapId: number, region: Region, up: number, down: number, coreUp: number, coreDown: number): InfluenceSpec => ({
+  const mid = (fapId: number, region: Region, up: number, down: number, coreUp: number, coreDown: number, coreX = 0.3): InfluenceSpec => ({
     fapId, region,
     radius: { x: 0.95 * halfW, up, down, z: 3 * fapu.mns0 },
-    core: { x: 0.12 * halfW, up: coreUp, down: coreDown, z: 2 * fapu.mns0 },
+    core: { x: coreX * halfW, up: coreUp, down: coreDown, z: 2 * fapu.mns0 },
   });
   const side = (fapId: number, region: Region, up: number, down: number): InfluenceSpec => ({
     fapId, region,

@@ -6,7 +6,7 @@ export interface HeadShell {
   readonly positions: Float32Array;
   /** Triangles over the combined vertex numbering (face vertices first). */
   readonly indices: Uint32Array;
-  /** 1 for scalp (hair) vertices, 0 for skin, per new vertex. */
+  /** Per new vertex: > 0 scalp (hair coverage 0..1), <= 0 skin; on the neck −t (0 at the jaw, −1 at the bottom). */
   readonly hair: Float32Array;
   readonly vertexCount: number;
 }
@@ -127,7 +127,7 @@ export function buildHeadShell(positions: ArrayLike<number>, loop: readonly numb
       }
       const o = 3 * (j * R + (k - 1));
       out[o] = px; out[o + 1] = py; out[o + 2] = pz;
-      hair[j * R + (k - 1)] = lower ? 0 : hairMask(px - cx, py - cy, pz - cz, rx, ry, rz, t);
+      hair[j * R + (k - 1)] = lower ? -t : hairMask(px - cx, py - cy, pz - cz, rx, ry, rz);
     }
   }
   const idx: number[] = [];
@@ -147,8 +147,9 @@ function smooth(t: number): number {
   return t * t * (3 - 2 * t);
 }
 
-function hairMask(x: number, y: number, z: number, rx: number, ry: number, rz: number, t: number): number {
-  const up = y / ry, back = -z / rz;
-  const v = Math.max(up - 0.05 + 0.4 * back, back - 0.35 + 0.3 * up);
-  return Math.min(1, Math.max(0, (v + 0.1) / 0.3)) * Math.min(1, t * 3);
+/** Scalp coverage: the crown and the back of the head down to about ear level, soft at the edges. */
+function hairMask(x: number, y: number, z: number, rx: number, ry: number, rz: number): number {
+  const up = y / ry, back = -z / rz, side = Math.abs(x) / rx;
+  const v = Math.max(up + 0.15 + 0.3 * back, back * 0.8 + 0.25 * up + 0.1 * side);
+  return Math.min(1, Math.max(0, (v - 0.35) / 0.2));
 }

@@ -15,6 +15,8 @@ export interface FaceRendererOptions {
   /** Device pixel ratio cap (SwiftShader / weak GPUs). */
   maxPixelRatio?: number;
   background?: number | null;
+  /** Camera yaw around the head (radians; 0 = frontal). */
+  yaw?: number;
 }
 
 export class FaceRenderer {
@@ -67,7 +69,8 @@ export class FaceRenderer {
     const hairRgb = [0.16, 0.11, 0.085];
     for (let k = 0; k < shell.vertexCount; k++) {
       const h = shell.hair[k], o = 3 * (nFace + k);
-      for (let c = 0; c < 3; c++) colors[o + c] = 1 + (hairRgb[c] - 1) * h;
+      if (h >= 0) for (let c = 0; c < 3; c++) colors[o + c] = 1 + (hairRgb[c] - 1) * h;
+      else for (let c = 0; c < 3; c++) colors[o + c] = 1 + 0.55 * h; // the neck fades into the background
     }
     computeNormals(this.positions, this.allIndices, this.normals);
     this.geometry.setAttribute('position', new THREE.BufferAttribute(this.positions, 3).setUsage(THREE.DynamicDrawUsage));
@@ -118,8 +121,8 @@ export class FaceRenderer {
     cavity.position.set(0, mouthY - 0.1 * mouthW, lipZ - 0.85 * mouthW);
     this.scene.add(cavity);
     const tongue = new THREE.Mesh(new THREE.SphereGeometry(1, 24, 16), new THREE.MeshStandardMaterial({ color: 0x9a4a4a, roughness: 0.55 }));
-    tongue.scale.set(0.33 * mouthW, 0.12 * mouthW, 0.5 * mouthW);
-    tongue.position.set(0, mouthY - 0.2 * mouthW, lipZ - 0.6 * mouthW);
+    tongue.scale.set(0.3 * mouthW, 0.09 * mouthW, 0.45 * mouthW);
+    tongue.position.set(0, mouthY - 0.3 * mouthW, lipZ - 0.75 * mouthW);
     this.scene.add(tongue);
     const toothMat = new THREE.MeshPhysicalMaterial({ color: 0xf1ece0, roughness: 0.3, clearcoat: 0.4 });
     const teethRow = (y: number, h: number) => {
@@ -143,7 +146,8 @@ export class FaceRenderer {
     this.scene.add(key, fill, rim, new THREE.HemisphereLight(0xf2f0ff, 0x4a3a30, 0.7));
 
     this.camera = new THREE.PerspectiveCamera(24, 1, 1, 500);
-    this.camera.position.set(0, 1.5, 62);
+    const yaw = opts.yaw ?? 0;
+    this.camera.position.set(62 * Math.sin(yaw), 1.5, 62 * Math.cos(yaw));
     this.camera.lookAt(0, -0.8, 0);
     this.resize();
   }

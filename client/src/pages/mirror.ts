@@ -10,8 +10,8 @@ import workletUrl from '../audio/capture-worklet.ts?worker&url';
 
 const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
 const canvas = $<HTMLCanvasElement>('face');
-const face = new FaceRenderer(canvas, { maxPixelRatio: 2 });
 const params = new URLSearchParams(location.search);
+const face = new FaceRenderer(canvas, { maxPixelRatio: 2, yaw: Number(params.get('yaw') ?? 0) });
 const ui = { conn: $('st-conn'), model: $('st-model'), offset: $('st-offset'), bitrate: $('st-bitrate'), frames: $('st-frames'), error: $('st-error') };
 const micButton = $<HTMLButtonElement>('mic'), wavInput = $<HTMLInputElement>('wav'), stopButton = $<HTMLButtonElement>('stop');
 addEventListener('resize', () => face.resize());
