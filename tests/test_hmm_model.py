@@ -363,3 +363,21 @@ def test_hyperparameter_validation(kwargs, message):
 def test_not_fitted():
     with pytest.raises(NotFittedError, match="not fitted yet"):
         JointHMM().score(np.zeros((4, 2)))
+
+
+def test_scatter_fallback_for_large_inputs_gives_same_em_step(rng, monkeypatch):
+    import mouthpiece.hmm.model as model_module
+
+    truth = known_model(rng, N=3, D=3)
+    X, lengths, _ = sample_sequences(truth, rng, 3, 80)
+    a = JointHMM(3, n_iter=3, random_state=1).fit(X, lengths)
+    monkeypatch.setattr(model_module, "_SCATTER_MAX_ELEMENTS", 10)
+    b = JointHMM(3, n_iter=3, random_state=1).fit(X, lengths)
+    np.testing.assert_allclose(b.covars_, a.covars_, rtol=1e-10)
+    np.testing.assert_allclose(b.monitor_.history, a.monitor_.history, rtol=1e-12)
+
+
+def test_log_parameter_views(fitted):
+    np.testing.assert_array_equal(np.exp(fitted.log_startprob_), fitted.startprob_)
+    np.testing.assert_allclose(np.exp(fitted.log_transmat_), fitted.transmat_, rtol=1e-15)
+    np.testing.assert_array_equal(fitted.log_weights_, np.zeros((3, 1)))

@@ -613,8 +613,78 @@ def forward_step(
         if log_startprob is None:
             raise ValueError("forward_step needs log_startprob at the first frame")
         return forward_init(log_startprob, log_b_t)
-    pred = log_normalize(np.asarray(log_alpha_prev)[:, None] + log_transmat, axis=0)[1]
-    return log_normalize(pred + np.asarray(log_b_t))
+    out = np.empty(log_transmat.shape[0])
+    log_c = _forward_step(
+        np.ascontiguousarray(log_alpha_prev, dtype=np.float64),
+        np.ascontiguousarray(log_transmat, dtype=np.float64),
+        np.ascontiguousarray(log_b_t, dtype=np.float64),
+        out,
+    )
+    return out, log_c
+
+
+@njit(cache=True)
+def _forward_step(log_alpha_prev, log_transmat, log_b_t, out):
+    n = out.shape[0]
+    m = -np.inf
+    for i in range(n):
+        if log_alpha_prev[i] > m:
+            m = log_alpha_prev[i]
+    p = np.empty(n)
+    for i in range(n):
+        p[i] = math.exp(log_alpha_prev[i] - m)
+    top = -np.inf
+    for j in range(n):
+        acc = 0.0
+        for i in range(n):
+            acc += p[i] * math.exp(log_transmat[i, j])
+        v = (m + math.log(acc) if acc > 0.0 else -np.inf) + log_b_t[j]
+        out[j] = v
+        if v > top:
+            top = v
+    acc = 0.0
+    for j in range(n):
+        acc += math.exp(out[j] - top)
+    log_c = top + math.log(acc)
+    for j in range(n):
+        out[j] -= log_c
+    return log_c
+
+
+@njit(cache=True)
+def _backward_window(log_transmat, log_b_window):
+    """Scaled backward pass over a window; returns (log_beta0, ok)."""
+    n = log_transmat.shape[0]
+    W = log_b_window.shape[0]
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = math.exp(log_transmat[i, j])
+    beta = np.ones(n)
+    w = np.empty(n)
+    for t in range(W - 1, -1, -1):
+        m = -np.inf
+        for j in range(n):
+            if log_b_window[t, j] > m:
+                m = log_b_window[t, j]
+        for j in range(n):
+            w[j] = math.exp(log_b_window[t, j] - m) * beta[j]
+        top = 0.0
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += A[i, j] * w[j]
+            beta[i] = acc
+            if acc > top:
+                top = acc
+        if not top > 0.0:
+            return beta, False
+        for i in range(n):
+            beta[i] /= top
+    out = np.empty(n)
+    for i in range(n):
+        out[i] = math.log(beta[i]) if beta[i] > 0.0 else -np.inf
+    return out, True
 
 
 def backward_window(log_transmat: np.ndarray, log_b_window: np.ndarray) -> np.ndarray:
@@ -629,10 +699,16 @@ def backward_window(log_transmat: np.ndarray, log_b_window: np.ndarray) -> np.nd
     Returns
     -------
     log_beta0 : np.ndarray [shape=(N,)]
-        ``log P(o_{t-W+1..t} | s_{t-W} = i)`` up to a constant, i.e. the message that turns the
-        filter at ``t-W`` into the fixed-lag smoothed posterior ``gamma_{t-W}`` (``W = lag``).
-        With ``W = 0`` returns zeros.
+        ``log P(o_{t-W+1..t} | s_{t-W} = i)`` up to a constant (max 0), i.e. the message that
+        turns the filter at ``t-W`` into the fixed-lag smoothed posterior ``gamma_{t-W}``
+        (``W = lag``).  With ``W = 0`` returns zeros.  Runs scaled in the probability domain
+        (numba); falls back to the log domain if a message underflows entirely.
     """
+    log_transmat = np.ascontiguousarray(log_transmat, dtype=np.float64)
+    log_b_window = np.ascontiguousarray(log_b_window, dtype=np.float64)
+    out, ok = _backward_window(log_transmat, log_b_window)
+    if ok:
+        return out
     n = log_transmat.shape[0]
     log_beta = np.zeros(n)
     for t in range(log_b_window.shape[0] - 1, -1, -1):

@@ -255,6 +255,24 @@ class JointHMM:
             raise ModelError(f"state_covars_ needs n_mix == 1, the model has {self.covars_.shape[1]}")
         return self.covars_[:, 0]
 
+    @property
+    def log_startprob_(self) -> np.ndarray:
+        """``log startprob_`` [shape=(N,)] (``-inf`` where zero)."""
+        self._check_fitted()
+        return self._log_startprob()
+
+    @property
+    def log_transmat_(self) -> np.ndarray:
+        """``log transmat_`` [shape=(N, N)] (``-inf`` where zero)."""
+        self._check_fitted()
+        return self._log_transmat()
+
+    @property
+    def log_weights_(self) -> np.ndarray:
+        """``log weights_`` [shape=(N, M)] (``-inf`` where zero)."""
+        self._check_fitted()
+        return self._log_weights()
+
     def _n_components(self) -> tuple[int, int, int]:
         N, M, D = self.means_.shape
         return N, M, D
