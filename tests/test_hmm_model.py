@@ -378,6 +378,6 @@ def test_scatter_fallback_for_large_inputs_gives_same_em_step(rng, monkeypatch):
 
 
 def test_log_parameter_views(fitted):
-    np.testing.assert_array_equal(np.exp(fitted.log_startprob_), fitted.startprob_)
+    np.testing.assert_allclose(np.exp(fitted.log_startprob_), fitted.startprob_, rtol=1e-15)
     np.testing.assert_allclose(np.exp(fitted.log_transmat_), fitted.transmat_, rtol=1e-15)
     np.testing.assert_array_equal(fitted.log_weights_, np.zeros((3, 1)))
