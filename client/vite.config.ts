@@ -11,8 +11,8 @@ export default defineConfig({
     chunkSizeWarningLimit: 900, // three.js is most of it
     rollupOptions: {
       input: {
-        index: resolve(__dirname, 'index.html'),
-        classroom: resolve(__dirname, 'classroom.html'),
+        index: resolve(import.meta.dirname, 'index.html'),
+        classroom: resolve(import.meta.dirname, 'classroom.html'),
       },
     },
   },

@@ -13,7 +13,7 @@ import {
 } from '../src/net/codec';
 import { unpackPcm16 } from '../src/audio/pcm';
 
-const dir = join(__dirname, '..', '..', 'proto', 'vectors');
+const dir = join(import.meta.dirname, '..', '..', 'proto', 'vectors');
 interface FapMeta { stream: JsonValue; previous: number[] | null; quantised?: number[][]; values?: number[][] }
 interface Vector { name: string; file: string; envelope: 'ClientMessage' | 'ServerMessage'; case: string; json: JsonValue; faps?: FapMeta; pcm16?: number[] }
 interface Invalid { name: string; file: string; envelope: string; error: string; reason: string; faps?: FapMeta }
