@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, MouthpieceError
-from ..faps import PAPER_FAPS, Fapu, fap_values, write_fap_csv
+from ..faps import Fapu, fap_values, write_fap_csv
 from ..features import save_wav
 
 VIDEO_SUFFIXES = (".mpg", ".mpeg", ".mp4", ".avi", ".mov", ".mkv", ".webm")
@@ -106,7 +106,7 @@ class CorpusSummary:
     def format(self) -> str:
         lines = [
             f"corpus {self.out_dir}: {len(self.utterances)} utterances, {self.minutes:.2f} min, "
-            f"{len(self.speakers)} speakers (tracker: {self.tracker})",
+            f"{len(self.speakers)} speakers (video tracker: {self.tracker})",
             f"frames: {self.frames_total} read, {self.frames_tracked} tracked, {self.frames_lost} lost",
             "speakers (minutes): " + ", ".join(f"{k} {v:.2f}" for k, v in self.speakers.items()),
         ]
@@ -331,7 +331,9 @@ def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: Corpu
     summary.frames_total += tracked.frames_read
     summary.frames_lost += lost
     if not kept:
-        raise InputError(f"{path}: no tracked stretch of at least {min_segment_s} s "
+        if tracked.frames_lost == 0 and n_frames / fps < min_segment_s:
+            raise InputError(f"recording lasts {n_frames / fps:.2f} s, shorter than the minimum {min_segment_s} s")
+        raise InputError(f"no tracked stretch of at least {min_segment_s} s "
                          f"({tracked.frames_lost} of {tracked.frames_read} frames lost)")
     whole = len(kept) == 1 and kept[0] == (0, n_frames)
     for k, (a, b) in enumerate(kept, start=1):
@@ -375,7 +377,7 @@ def build_corpus(
     fap_ids: Sequence[int] | None = None,
     neutral: str | int = "first",
     max_gap_s: float = 0.2,
-    min_segment_s: float = 1.0,
+    min_segment_s: float = 0.5,
     length_tolerance_s: float = 0.1,
     log: Log | None = None,
 ) -> CorpusSummary:
@@ -462,7 +464,7 @@ def add_corpus_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--faps", type=_faps_arg, default=None, help="FAP ids to emit, e.g. 51,52,59,60 (default: all available)")
     p.add_argument("--neutral", type=_neutral_arg, default="first", help="first (paper), most-closed, or a frame index")
     p.add_argument("--max-gap", type=float, default=0.2, help="interpolate face losses up to this many seconds")
-    p.add_argument("--min-segment", type=float, default=1.0, help="drop tracked parts shorter than this (s)")
+    p.add_argument("--min-segment", type=float, default=0.5, help="drop tracked parts shorter than this (s)")
     p.add_argument("--length-tolerance", type=float, default=0.1,
                    help="report audio/video length differences above this (s); both are trimmed to the shorter")
     p.set_defaults(func=cmd_corpus_build)
