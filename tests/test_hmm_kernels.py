@@ -259,3 +259,23 @@ def test_fixed_lag_validation():
         FixedLagViterbi(ls, lt, 1).push(np.zeros((2, 4)))
     with pytest.raises(InputError, match="NaN"):
         FixedLagSmoother(ls, lt, 1).push(np.full((1, 3), np.nan))
+
+
+# ---------------------------------------------------------------------------- k-means init
+
+
+def test_kmeans_finds_separated_blobs_and_never_leaves_a_cluster_empty(rng):
+    from mouthpiece.hmm.kmeans import kmeans
+
+    centers_true = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    X = np.concatenate([c + rng.normal(0, 0.5, size=(100, 2)) for c in centers_true])
+    centers, labels = kmeans(X, 3, rng=np.random.default_rng(0))
+    order = np.argsort(centers[:, 0] + 2 * centers[:, 1])
+    np.testing.assert_allclose(centers[order], centers_true, atol=0.2)
+    assert np.bincount(labels, minlength=3).min() == 100
+    # identical points: still one member per cluster
+    same = np.zeros((5, 2))
+    _, labels = kmeans(same, 5, rng=np.random.default_rng(1))
+    assert sorted(np.bincount(labels, minlength=5)) == [1, 1, 1, 1, 1]
+    _, labels = kmeans(np.repeat(X[:4], 3, axis=0), 4, rng=np.random.default_rng(2))
+    assert np.bincount(labels, minlength=4).min() >= 1
