@@ -64,7 +64,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         tol=args.tol,
         random_state=args.seed,
     )
-    bar = tqdm(total=options.n_iter, desc="Baum-Welch", unit="it", file=sys.stderr)
+    bar = tqdm(total=options.n_iter, desc="Baum-Welch", unit="it", file=sys.stderr, disable=None)  # off without a TTY
 
     def progress(iteration: int, log_likelihood: float) -> None:
         bar.update(1)
@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--covariance", choices=["full", "diag"], default="full")
     p.add_argument("--mix", type=int, default=1, help="Gaussians per state (paper: 1)")
     p.add_argument("--iter", type=int, default=100, help="maximum Baum-Welch iterations")
-    p.add_argument("--tol", type=float, default=1e-3, help="stop when the log-likelihood gains less")
+    p.add_argument("--tol", type=float, default=1e-4, help="stop when the log-likelihood per frame gains less")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--method", choices=["viterbi", "posterior"], default="viterbi", help="default decoder")
     p.add_argument("--lag", type=int, default=10, help="default streaming look-ahead in frames")

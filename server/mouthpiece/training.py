@@ -22,7 +22,8 @@ class TrainOptions:
     covariance_type: str = "full"
     n_mix: int = 1
     n_iter: int = 100
-    tol: float = 1e-3
+    tol: float = 1e-4
+    """Stop when the log-likelihood per training frame gains less than this in an iteration."""
     random_state: int = 0
 
 
@@ -47,7 +48,7 @@ def fit_hmm(
         covariance_type=options.covariance_type,
         n_mix=options.n_mix,
         n_iter=options.n_iter,
-        tol=options.tol,
+        tol=options.tol * len(X),  # JointHMM's tol is on the total log-likelihood
         random_state=options.random_state,
         progress=progress,
     )
