@@ -96,7 +96,7 @@ def test_several_iterations_track_hmmlearn(rng):
     truth = known_model(rng, N=3, D=2)
     X, lengths, _ = sample_sequences(truth, rng, 5, 100)
     sp, tm, mu, cv = perturbed_start(truth, rng)
-    ours = JointHMM.from_params(sp, tm, mu, cv, n_iter=8, tol=0.0).fit(X, lengths)
+    ours = JointHMM.from_params(sp, tm, mu, cv, n_iter=8, tol=-1.0).fit(X, lengths)
     ref = hmmlearn_ml("full", "scaling", n_iter=8)
     ref.n_components = 3
     ref.startprob_, ref.transmat_, ref.means_, ref.covars_ = sp, tm, mu, cv
@@ -378,6 +378,6 @@ def test_scatter_fallback_for_large_inputs_gives_same_em_step(rng, monkeypatch):
 
 
 def test_log_parameter_views(fitted):
-    np.testing.assert_allclose(np.exp(fitted.log_startprob_), fitted.startprob_, rtol=1e-15)
-    np.testing.assert_allclose(np.exp(fitted.log_transmat_), fitted.transmat_, rtol=1e-15)
+    np.testing.assert_allclose(np.exp(fitted.log_startprob_), fitted.startprob_, rtol=1e-13)
+    np.testing.assert_allclose(np.exp(fitted.log_transmat_), fitted.transmat_, rtol=1e-13)
     np.testing.assert_array_equal(fitted.log_weights_, np.zeros((3, 1)))

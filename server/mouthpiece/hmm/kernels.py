@@ -12,6 +12,11 @@ Conventions
 
 Numerics
 --------
+The numba loops for the Mahalanobis distances and the scaled forward-backward allow only the
+``reassoc``/``contract`` fast-math flags (sums may be reordered / fused); never ``nnan``/``ninf``,
+so infinities and NaN checks keep their meaning.  Viterbi uses no fast-math at all (its result
+must be bit-identical between the offline and the streaming decoder).
+
 Offline forward-backward runs in the *scaled* probability domain: each frame's emission
 likelihoods are shifted by their maximum (``b_t = exp(log_b_t - max log_b_t)``, so the best state
 has ``b = 1``) and the forward variable is renormalised every frame.  This is exact (the shifts are
@@ -126,7 +131,7 @@ def log_gaussian_full(
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"reassoc", "contract"})
 def _sq_mahalanobis(X, means, inv_chol, out):
     """out[t, k] = ||inv_chol[k] (X[t] - means[k])||^2 (lower-triangular inv_chol)."""
     T, D = X.shape
@@ -225,7 +230,7 @@ def split_lengths(n_frames: int, lengths) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"reassoc", "contract"})
 def _fb_scaled(b, startprob, transmat, lengths, alpha, beta, scale):
     """Scaled forward-backward over concatenated sequences (in-place into alpha/beta/scale).
 
@@ -482,27 +487,37 @@ def _viterbi_init(log_startprob, log_b0, delta):
 @njit(cache=True)
 def _viterbi_steps(delta, log_transmat, log_b, psi):
     """Advance ``delta`` (N,) over frames ``log_b`` (L, N) in place, writing backpointers
-    ``psi`` (L, N); returns the sum of per-frame offsets removed by renormalisation."""
+    ``psi`` (L, N); returns the sum of per-frame offsets removed by renormalisation.
+
+    The max over predecessors runs with the predecessor loop outside and the target loop
+    inside (contiguous rows of ``log_transmat``, vectorisable); strict ``>`` in ascending
+    predecessor order keeps the first maximiser, as ``argmax`` does.
+    """
     n = delta.shape[0]
-    new = np.empty(n)
+    best = np.empty(n)
+    arg = np.empty(n, dtype=np.int64)
     total = 0.0
     for t in range(log_b.shape[0]):
+        d0 = delta[0]
+        for j in range(n):
+            best[j] = d0 + log_transmat[0, j]
+            arg[j] = 0
+        for i in range(1, n):
+            di = delta[i]
+            for j in range(n):
+                v = di + log_transmat[i, j]
+                if v > best[j]:
+                    best[j] = v
+                    arg[j] = i
         m_all = -np.inf
         for j in range(n):
-            best = -np.inf
-            arg = 0
-            for i in range(n):
-                v = delta[i] + log_transmat[i, j]
-                if v > best:
-                    best = v
-                    arg = i
-            psi[t, j] = arg
-            v = best + log_b[t, j]
-            new[j] = v
+            psi[t, j] = arg[j]
+            v = best[j] + log_b[t, j]
+            best[j] = v
             if v > m_all:
                 m_all = v
         for j in range(n):
-            delta[j] = new[j] - m_all
+            delta[j] = best[j] - m_all
         total += m_all
     return total
 
