@@ -1,4 +1,5 @@
-"""Markerless tracking: head-motion removal, FAPU, neutral choice, gap filling; MediaPipe on a real clip."""
+"""Markerless tracking: frontalisation into the canonical face, speaker-level neutral and FAPU,
+neutral choice, gap filling; MediaPipe on a real clip."""
 
 from __future__ import annotations
 
@@ -8,22 +9,28 @@ import numpy as np
 import pytest
 
 from mouthpiece.errors import InputError
+from mouthpiece.video.canonical import canonical_available, canonical_face
 from mouthpiece.video.mediapipe_tracker import (
     LANDMARK_POINTS,
     MARKERLESS_FAPS,
     N_LANDMARKS,
-    NOSE_BASE,
+    NOSTRILS,
     LandmarkTrack,
-    align_to_reference,
     capture_available,
     choose_neutral,
+    faps_against,
     fill_short_gaps,
+    frontalise,
     landmarks_to_faps,
+    neutral_of,
     run_worker,
     similarity_transform,
+    speaker_neutral,
 )
 
 FPS = 25.0
+CANONICAL_OK, CANONICAL_WHY = canonical_available()
+needs_canonical = pytest.mark.skipif(not CANONICAL_OK, reason=CANONICAL_WHY)
 
 
 def rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -34,38 +41,33 @@ def rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return rz @ rx @ ry
 
 
-def synthetic_face(rng: np.random.Generator, n_frames: int) -> np.ndarray:
-    """(n, 468, 3) landmarks in pixels, frontal, y down: a rigid face whose lips and jaw move."""
-    base = rng.uniform([-60, -80, -30], [60, 80, 10], size=(N_LANDMARKS, 3))
-    base[33], base[263] = (-40, -30, 0), (40, -30, 0)  # eyes level
-    base[NOSE_BASE] = (0, 20, -15)
-    base[LANDMARK_POINTS["8.1"]], base[LANDMARK_POINTS["8.2"]] = (0, 42, -10), (0, 58, -10)
-    base[LANDMARK_POINTS["8.3"]], base[LANDMARK_POINTS["8.4"]] = (25, 50, -5), (-25, 50, -5)
-    base[LANDMARK_POINTS["2.2"]], base[LANDMARK_POINTS["2.3"]] = (0, 47, -8), (0, 53, -8)
-    base[LANDMARK_POINTS["2.1"]] = (0, 90, -5)
+def lip_motion(n_frames: int, phase: float = 0.0) -> np.ndarray:
+    """(n, 468, 3) displacement (cm, canonical axes) of lips and jaw: the mouth opens and closes."""
     t = np.arange(n_frames) / FPS
-    opening = 8.0 * np.clip(np.sin(2 * np.pi * 1.3 * t), 0, None)
-    faces = np.repeat(base[None], n_frames, axis=0)
+    opening = 0.6 * np.clip(np.sin(2 * np.pi * 1.3 * t + phase), 0, None)
+    d = np.zeros((n_frames, N_LANDMARKS, 3))
     for name, gain in (("8.1", -0.3), ("2.2", -0.25), ("8.2", 1.0), ("2.3", 0.9), ("2.1", 1.2)):
-        faces[:, LANDMARK_POINTS[name], 1] += gain * opening
-    faces[:, LANDMARK_POINTS["8.3"], 0] += 0.2 * opening
-    faces[:, LANDMARK_POINTS["8.4"], 0] -= 0.2 * opening
-    faces[:, LANDMARK_POINTS["8.3"], 1] += 0.3 * opening
-    faces[:, LANDMARK_POINTS["8.4"], 1] += 0.25 * opening
-    return faces + np.array([180.0, 150.0, 0.0])
+        d[:, LANDMARK_POINTS[name], 1] += gain * opening
+    d[:, LANDMARK_POINTS["8.3"], 0] += 0.2 * opening
+    d[:, LANDMARK_POINTS["8.4"], 0] -= 0.2 * opening
+    d[:, LANDMARK_POINTS["8.3"], 1] += 0.3 * opening
+    d[:, LANDMARK_POINTS["8.4"], 1] += 0.25 * opening
+    return d
 
 
-def move_head(faces: np.ndarray, rng: np.random.Generator, *, reference_in_plane: bool = True) -> np.ndarray:
-    """Random similarity per frame: 3-D rotation up to ~25 deg, scale 0.7-1.3, translation.
-    The reference frame (0) only gets in-plane roll, scale and translation."""
+def synthetic_face(n_frames: int, phase: float = 0.0) -> np.ndarray:
+    """The canonical face (cm, image axes) with moving lips, frontal: the truth in the canonical frame."""
+    return canonical_face()[None] + lip_motion(n_frames, phase)
+
+
+def pose_per_frame(faces: np.ndarray, rng: np.random.Generator, *, width: float = 360, height: float = 288) -> np.ndarray:
+    """What a camera gives: per frame a random 3-D rotation (yaw/pitch/roll up to ~30 deg), scale
+    (face 5-15 px per cm) and translation, in pixels."""
     out = np.empty_like(faces)
-    centre = faces[0].mean(axis=0)
     for k, face in enumerate(faces):
-        yaw, pitch, roll = rng.uniform(-0.45, 0.45, 3)
-        if k == 0 and reference_in_plane:
-            yaw = pitch = 0.0
-        s, t = rng.uniform(0.7, 1.3), rng.uniform(-40, 40, 3)
-        out[k] = s * (face - centre) @ rotation(yaw, pitch, roll).T + centre + t
+        yaw, pitch, roll = rng.uniform(-0.5, 0.5, 3)
+        s, t = rng.uniform(5, 15), rng.uniform([0.3 * width, 0.3 * height, -50], [0.7 * width, 0.7 * height, 50])
+        out[k] = s * face @ rotation(yaw, pitch, roll).T + t
     return out
 
 
@@ -77,45 +79,77 @@ def test_similarity_transform_recovers_a_known_pose(rng: np.random.Generator) ->
     assert s == pytest.approx(1.7) and np.allclose(r_hat, r) and np.allclose(t, [3.0, -1.0, 2.0])
 
 
-def test_head_motion_does_not_change_the_faps(rng: np.random.Generator) -> None:
-    faces = synthetic_face(rng, 60)
-    still = landmarks_to_faps(LandmarkTrack(faces, np.arange(60) / FPS, FPS, 360, 288))
-    moved = landmarks_to_faps(LandmarkTrack(move_head(faces, rng), np.arange(60) / FPS, FPS, 360, 288))
-    assert still.fap_ids == MARKERLESS_FAPS
-    assert np.ptp(still.faps[:, 1]) > 100  # the lips really move
-    np.testing.assert_allclose(moved.faps, still.faps, atol=1e-6)
-    assert moved.fapu.mns0 / moved.fapu.mw0 == pytest.approx(still.fapu.mns0 / still.fapu.mw0)
+@needs_canonical
+def test_canonical_face_is_mediapipes_model_in_image_axes() -> None:
+    face = canonical_face()
+    assert face.shape == (N_LANDMARKS, 3)
+    # image axes: subject's right eye (33) on the image left, eyes above the mouth (y down),
+    # nose tip (1) nearest the camera (smallest z)
+    assert face[33, 0] < 0 < face[263, 0] and face[33, 1] < face[0, 1] < face[17, 1]
+    assert np.argmin(face[:, 2]) in (1, 4) and face[NOSTRILS[0], 0] < 0 < face[NOSTRILS[1], 0]
 
 
-def test_without_alignment_head_motion_would_swamp_the_lips(rng: np.random.Generator) -> None:
+@needs_canonical
+def test_frontalisation_makes_faps_independent_of_head_pose(rng: np.random.Generator) -> None:
+    truth = synthetic_face(60)
+    seen = pose_per_frame(truth, rng)
+    aligned, residual = frontalise(seen)
+    assert residual.max() < 1e-9
+    np.testing.assert_allclose(aligned, truth, atol=1e-9)  # back in the canonical frame, cm
+    frontal = landmarks_to_faps(LandmarkTrack(truth, np.arange(60) / FPS, FPS, 360, 288))
+    posed = landmarks_to_faps(LandmarkTrack(seen, np.arange(60) / FPS, FPS, 360, 288))
+    assert posed.fap_ids == MARKERLESS_FAPS and np.ptp(frontal.faps[:, 1]) > 100  # the lips really move
+    np.testing.assert_allclose(posed.faps, frontal.faps, atol=1e-6)
+    assert posed.fapu.mns0 == pytest.approx(frontal.fapu.mns0) and posed.fapu.mw0 == pytest.approx(frontal.fapu.mw0)
+    # without frontalisation the head motion swamps the lips
+    raw = {name: seen[:, i, :2] for name, i in LANDMARK_POINTS.items()}
     from mouthpiece.faps import fap_values
 
-    faces = synthetic_face(rng, 60)
-    still = landmarks_to_faps(LandmarkTrack(faces, np.arange(60) / FPS, FPS, 360, 288))
-    moved = move_head(faces, rng)
-    raw_points = {name: moved[:, i, :2] for name, i in LANDMARK_POINTS.items()}
-    raw = fap_values(raw_points, still.fapu, list(MARKERLESS_FAPS))
-    assert np.abs(raw - still.faps).max() > 300  # the test's head motion is large ...
-    aligned = landmarks_to_faps(LandmarkTrack(moved, np.arange(60) / FPS, FPS, 360, 288))
-    assert np.abs(aligned.faps - still.faps).max() < 1e-6  # ... and fully removed
+    assert np.abs(fap_values(raw, frontal.fapu, list(MARKERLESS_FAPS)) - frontal.faps).max() > 300
 
 
-def test_fapu_from_the_neutral_frame(rng: np.random.Generator) -> None:
-    faces = synthetic_face(rng, 10)
-    result = landmarks_to_faps(LandmarkTrack(faces, np.arange(10) / FPS, FPS, 360, 288))
-    assert result.neutral == 0
-    assert result.fapu.mw0 == pytest.approx(50.0)  # corners at x = -25 / +25
-    assert result.fapu.mns0 == pytest.approx(30.0)  # corners' line y = 50, nose base y = 20
-    assert np.all(result.faps[0] == 0.0)
+@needs_canonical
+def test_two_clips_in_different_poses_share_one_frame(rng: np.random.Generator) -> None:
+    """The old per-clip alignment measured each clip in its neutral frame's pose; the canonical
+    frame is the same for every clip, so a speaker's clips get the same FAPs for the same lips."""
+    truth = synthetic_face(40)
+    a = frontalise(pose_per_frame(truth, rng))[0]
+    b = frontalise(pose_per_frame(truth, rng))[0]
+    np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+@needs_canonical
+def test_speaker_neutral_is_shared_across_clips(rng: np.random.Generator) -> None:
+    clip1 = synthetic_face(50, phase=0.3)  # never fully closed: its sine starts open
+    clip2 = synthetic_face(80, phase=-2.0)  # closed for a while
+    clip1[:, LANDMARK_POINTS["2.3"], 1] += 0.05  # clip 1's lips never close as far
+    clips = [frontalise(pose_per_frame(c, rng))[0] for c in (clip1, clip2)]
+    c, k = speaker_neutral(clips, "most-closed")
+    assert c == 1  # the most-closed frame is in clip 2 ...
+    points, fapu = neutral_of(clips[c][k])
+    f1, f2 = (faps_against(x, points, fapu) for x in clips)
+    assert np.all(f2[k] == 0.0)
+    # ... and both clips are measured against it: where clip 1's lips equal clip 2's closed lips
+    # plus the 0.05 cm offset, FAP 52 says exactly that offset, not 0
+    col = list(MARKERLESS_FAPS).index(52)
+    closed1 = int(np.argmin(np.abs(lip_motion(50, 0.3)[:, LANDMARK_POINTS["8.2"], 1])))
+    assert f1[closed1, col] == pytest.approx(-lip_motion(50, 0.3)[closed1, LANDMARK_POINTS["8.2"], 1] / fapu.mns, abs=1e-6)
+    # FAPU from the canonical neutral: MW0 = corner distance, MNS0 = nostrils' line to corners' line
+    face = clips[c][k]
+    assert fapu.mw0 == pytest.approx(np.linalg.norm(face[291, :2] - face[61, :2]))
+    assert fapu.mns0 == pytest.approx(abs((face[291, 1] + face[61, 1]) / 2 - face[list(NOSTRILS), 1].mean()))
+    assert speaker_neutral(clips, "first") == (0, 0)
 
 
 def test_neutral_choice(rng: np.random.Generator) -> None:
-    faces = synthetic_face(rng, 40)
-    gap = faces[:, LANDMARK_POINTS["2.3"], 1] - faces[:, LANDMARK_POINTS["2.2"], 1]
-    faces[0, LANDMARK_POINTS["2.3"], 1] += 5.0  # the first frame is not closed
+    faces = rng.normal(size=(40, N_LANDMARKS, 3))
+    faces[:, LANDMARK_POINTS["8.3"], 0], faces[:, LANDMARK_POINTS["8.4"], 0] = 3.0, -3.0
+    faces[:, LANDMARK_POINTS["8.3"], 1] = faces[:, LANDMARK_POINTS["8.4"], 1] = 0.0
+    faces[:, LANDMARK_POINTS["2.2"]] = 0.0
+    faces[:, LANDMARK_POINTS["2.3"]] = 0.0
+    faces[:, LANDMARK_POINTS["2.3"], 1] = gap = rng.uniform(0.1, 1.0, 40)
     assert choose_neutral(faces, "first") == 0
-    closed = choose_neutral(faces, "most-closed")
-    assert gap[closed] == pytest.approx(gap[1:].min())
+    assert choose_neutral(faces, "most-closed") == int(np.argmin(gap))
     assert choose_neutral(faces, 7) == 7
     with pytest.raises(InputError, match="neutral must be"):
         choose_neutral(faces, "middle")
@@ -125,8 +159,9 @@ def test_neutral_choice(rng: np.random.Generator) -> None:
         choose_neutral(faces, 1)
 
 
+@needs_canonical
 def test_short_gaps_are_interpolated_long_ones_reported(rng: np.random.Generator) -> None:
-    faces = synthetic_face(rng, 100)
+    faces = pose_per_frame(synthetic_face(100), rng)
     faces[10:14] = np.nan  # 0.16 s: filled
     faces[40:60] = np.nan  # 0.8 s: reported
     faces[95:] = np.nan  # at the end: cannot be interpolated

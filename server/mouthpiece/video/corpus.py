@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from collections import Counter
@@ -57,6 +58,8 @@ class UtteranceRecord:
     frames_lost: int
     fps: float
     warnings: list[str] = field(default_factory=list)
+    av_lag_s: float | None = None  # estimated lip/audio lag of the recording (s, + = audio later)
+    sync_shift_s: float = 0.0  # by how much the FAP track was delayed to meet the audio
 
 
 @dataclass
@@ -110,6 +113,15 @@ class CorpusSummary:
             f"frames: {self.frames_total} read, {self.frames_tracked} tracked, {self.frames_lost} lost",
             "speakers (minutes): " + ", ".join(f"{k} {v:.2f}" for k, v in self.speakers.items()),
         ]
+        shifted = [u for u in self.utterances if u.sync_shift_s]
+        if shifted:
+            lines.append(f"A/V sync: {len(shifted)} parts shifted: " + ", ".join(
+                f"{u.name} {1000 * u.sync_shift_s:+.0f} ms" for u in shifted))
+        kept = sorted({(u.name.split('.p')[0], u.av_lag_s) for u in self.utterances
+                       if not u.sync_shift_s and u.av_lag_s})
+        if kept:
+            lines.append("A/V lag not confident enough to apply: " + ", ".join(
+                f"{name} {1000 * lag:+.0f} ms" for name, lag in kept))
         for w in self.warnings:
             lines.append(f"warning: {w['source']}: {w['warning']}")
         for f in self.failures:
@@ -150,7 +162,10 @@ def dataset_of(path: Path) -> str:
 def speaker_id(path: Path) -> str:
     """Speaker of a recording, from the naming of each data set.
 
-    GRID: one speaker per folder (``grid``); styletalk: the file name up to the first ``_``
+    GRID: ``idN_...`` -> ``grid_sN``; any other GRID clip name carries no speaker id, so each
+    clip is its own speaker (``grid_bbaf2n``) -- the 11 clips in ``../shared/data/av/grid`` show
+    ten different people, and pooling them as one speaker mixed ten faces (docs/capture.md);
+    styletalk: the file name up to the first ``_``
     (``Obama_clip1`` -> ``obama``, ``KristiNoem`` -> ``kristinoem``); VoxCeleb2 / LRS2: one
     speaker per file id (``voxceleb2_00002``); Haskins / MOCHA: the speaker code
     (``F01``, ``M01``, ``fsew0``); anything else: the folder name.
@@ -158,7 +173,8 @@ def speaker_id(path: Path) -> str:
     dataset = dataset_of(path).lower()
     stem = path.stem
     if dataset == "grid":
-        return "grid"
+        match = re.match(r"id(\d+)_", stem)
+        return f"grid_s{int(match.group(1))}" if match else f"grid_{stem}"
     if dataset == "styletalk":
         return stem.split("_")[0].lower()
     if dataset in ("voxceleb2", "lrs2", "lrs3", "voxceleb"):
@@ -191,26 +207,83 @@ class Tracked:
     meta: dict = field(default_factory=dict)
 
 
-def _track_video(path: Path, tracker: str, fap_ids: Sequence[int] | None, neutral, max_gap_s: float) -> Tracked:
+def load_landmarks(path: Path, cache: Path | None = None):
+    """The MediaPipe worker's landmarks of ``path``; with ``cache``, kept in ``cache/NAME.npz``
+    (reused while the source's size and mtime are unchanged)."""
+    from .mediapipe_tracker import LandmarkTrack, run_worker
+
+    stat = path.stat()
+    key = np.array([stat.st_size, int(stat.st_mtime)], dtype=np.int64)
+    cached = None if cache is None else Path(cache) / f"{utterance_name(path)}.npz"
+    if cached is not None and cached.is_file():
+        with np.load(cached) as data:
+            if "source_key" in data and np.array_equal(data["source_key"], key):
+                return LandmarkTrack(data["landmarks"].astype(np.float64), data["times"].astype(np.float64),
+                                     float(data["fps"]), int(data["width"]), int(data["height"]))
+    track = run_worker(path)
+    if cached is not None:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cached, landmarks=track.landmarks.astype(np.float32), times=track.times, fps=track.fps,
+                 width=track.width, height=track.height, source_key=key)
+    return track
+
+
+@dataclass
+class Frontal:
+    """Phase 1 of a MediaPipe video: frontalised landmarks and the audio, waiting for the
+    speaker's neutral face (phase 2 needs all of the speaker's clips)."""
+
+    path: Path
+    front: object  # mediapipe_tracker.FrontalTrack
+    audio: np.ndarray
+    sr: int
+    fps: float
+
+
+def _frontal_video(path: Path, max_gap_s: float, cache: Path | None) -> Frontal:
+    from .mediapipe_tracker import frontalise_track
     from .reader import align_audio, probe, read_audio
 
     info = probe(path)  # InputError: unreadable / no video stream
     if not info.has_audio:
         raise InputError(f"{path} has no audio track")
     y, sr, audio_start = read_audio(path)
-    if tracker == "mediapipe":
-        from .mediapipe_tracker import MARKERLESS_FAPS, run_worker, landmarks_to_faps
+    raw = load_landmarks(path, cache)
+    front = frontalise_track(raw, max_gap_s=max_gap_s)
+    video_start = float(raw.times[0]) if len(raw.times) else 0.0
+    return Frontal(path, front, align_audio(y, sr, audio_start, video_start), sr, raw.fps or info.fps)
 
-        raw = run_worker(path)
-        result = landmarks_to_faps(raw, tuple(fap_ids or MARKERLESS_FAPS), neutral=neutral, max_gap_s=max_gap_s)
-        video_start = float(raw.times[0]) if len(raw.times) else 0.0
-        fps = raw.fps or info.fps
-        out = Tracked(result.faps, result.fap_ids, fps, y, sr, result.fapu, "px", result.neutral,
-                      result.frames, result.frames_lost, {"long_gaps": result.long_gaps})
-    elif tracker == "markers":
-        out, video_start = _track_markers(path, tuple(fap_ids or MARKER_FAPS), neutral, max_gap_s, y, sr)
+
+def _mediapipe_tracked(clips: Sequence[Frontal], fap_ids: Sequence[int] | None, neutral, scope: str) -> list[Tracked]:
+    """Phase 2: FAPs of one speaker's clips against the speaker's (or each clip's) neutral face."""
+    from .mediapipe_tracker import MARKERLESS_FAPS, choose_neutral, faps_against, neutral_of, speaker_neutral
+
+    ids = tuple(fap_ids or MARKERLESS_FAPS)
+    if scope == "speaker" and not isinstance(neutral, int):
+        c, k = speaker_neutral([clip.front.aligned for clip in clips], neutral)
+        choices = [(c, k)] * len(clips)
     else:
-        raise InputError(f"tracker must be 'mediapipe' or 'markers', got {tracker!r}")
+        choices = [(i, choose_neutral(clip.front.aligned, neutral)) for i, clip in enumerate(clips)]
+    out = []
+    for clip, (c, k) in zip(clips, choices):
+        points, fapu = neutral_of(clips[c].front.aligned[k])
+        faps = faps_against(clip.front.aligned, points, fapu, ids)
+        meta = {"long_gaps": clip.front.long_gaps, "neutral_scope": scope if not isinstance(neutral, int) else "clip",
+                "neutral_clip": utterance_name(clips[c].path),
+                "frontal_residual_cm": round(float(np.nanmedian(clip.front.residual)), 3)}
+        out.append(Tracked(faps, ids, clip.fps, clip.audio, clip.sr, fapu, "cm", k,
+                           clip.front.frames, clip.front.frames_lost, meta))
+    return out
+
+
+def _track_marker_video(path: Path, fap_ids: Sequence[int] | None, neutral, max_gap_s: float) -> Tracked:
+    from .reader import align_audio, probe, read_audio
+
+    info = probe(path)  # InputError: unreadable / no video stream
+    if not info.has_audio:
+        raise InputError(f"{path} has no audio track")
+    y, sr, audio_start = read_audio(path)
+    out, video_start = _track_markers(path, tuple(fap_ids or MARKER_FAPS), neutral, max_gap_s, y, sr)
     out.audio = align_audio(y, sr, audio_start, video_start)
     return out
 
@@ -274,41 +347,13 @@ def _track_ema(path: Path, fap_ids: Sequence[int] | None, neutral) -> Tracked:
                    {**rec.meta, "fapu_note": "nominal MNS0 30 mm, MW0 50 mm (no nostril coil)"})
 
 
-def av_lag(faps: np.ndarray, fap_ids: Sequence[int], audio: np.ndarray, sr: int, fps: float,
-           max_lag_s: float = 0.2) -> tuple[float, float] | None:
-    """Audio/lip sync: the lag (s, positive = audio later than the lips) that maximises the
-    correlation of lip opening (-(FAP 51 + FAP 52)) with the audio log energy, and that r."""
-    if 51 not in fap_ids or 52 not in fap_ids:
-        return None
-    opening = -(faps[:, list(fap_ids).index(51)] + faps[:, list(fap_ids).index(52)])
-    hop = sr / fps
-    n = min(len(opening), int(len(audio) / hop))
-    if n < 10:
-        return None
-    energy = np.array([np.log(np.mean(audio[int(k * hop): int((k + 1) * hop)] ** 2) + 1e-8) for k in range(n)])
-    opening = opening[:n]
-    ok = np.isfinite(opening)
-    best = (0.0, -np.inf)
-    max_lag = int(round(max_lag_s * fps))
-    for lag in range(-max_lag, max_lag + 1):
-        a = opening[max(0, -lag): n - max(0, lag)]
-        b = energy[max(0, lag): n - max(0, -lag)]
-        m = ok[max(0, -lag): n - max(0, lag)]
-        if m.sum() < 10 or np.std(a[m]) == 0 or np.std(b[m]) == 0:
-            continue
-        r = float(np.corrcoef(a[m], b[m])[0, 1])
-        if r > best[1]:
-            best = (lag / fps, r)
-    return best if np.isfinite(best[1]) else None
-
-
 def _segments(valid: np.ndarray) -> list[tuple[int, int]]:
     edges = np.diff(np.concatenate([[0], valid.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
 
 
 def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: CorpusSummary, *,
-                     source: str, length_tolerance_s: float, min_segment_s: float) -> None:
+                     source: str, length_tolerance_s: float, min_segment_s: float, sync: str = "off") -> None:
     name, speaker = utterance_name(path), speaker_id(path)
     warnings: list[str] = []
     fps, sr = tracked.fps, tracked.sr
@@ -319,6 +364,16 @@ def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: Corpu
     n_frames = min(len(tracked.faps), int(round(audio_s * fps)))
     faps = tracked.faps[:n_frames]
     audio = tracked.audio[: min(len(tracked.audio), int(round(n_frames / fps * sr)))]
+    lag, shift, offset = None, 0.0, 0
+    if source == "video" and n_frames > 0:
+        from .sync import clip_lag, shift_track
+
+        lag = clip_lag(faps, tracked.fap_ids, fps, audio, sr)
+        if sync == "auto" and lag is not None and lag.is_confident():
+            shift = lag.lag_s
+            faps, offset, stop = shift_track(faps, fps, shift)
+            audio = audio[int(round(offset / fps * sr)): int(round(stop / fps * sr))]
+            n_frames = len(faps)
     lost = tracked.frames_lost
     for start, stop in tracked.meta.get("long_gaps", []):
         warnings.append(f"face lost for {(stop - start) / fps:.2f} s (frames {start}-{stop - 1}): not interpolated")
@@ -340,7 +395,6 @@ def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: Corpu
         part_name = name if whole else f"{name}.p{k}"
         seg_faps = faps[a:b]
         seg_audio = audio[int(round(a / fps * sr)): int(round(b / fps * sr))]
-        lag = av_lag(seg_faps, tracked.fap_ids, seg_audio, sr, fps)
         meta = {
             "speaker": speaker,
             "language": "en",
@@ -354,9 +408,12 @@ def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: Corpu
             "neutral_frame": tracked.neutral,
             "frames": int(b - a),
             "frames_lost": int(lost if whole else 0),
-            "start_s": a / fps,
-            "av_lag_s": None if lag is None else round(lag[0], 3),
-            "av_r": None if lag is None else round(lag[1], 3),
+            "start_s": (a + offset) / fps,
+            "av_lag_s": None if lag is None else round(lag.lag_s, 3),
+            "av_r": None if lag is None else round(lag.r, 3),
+            "av_r_zero": None if lag is None else round(lag.r_zero, 3),
+            "sync": sync if source == "video" else "off (EMA is recorded in sync)",
+            "sync_shift_s": round(shift, 3),
             "warnings": warnings,
         }
         meta.update({k2: v for k2, v in tracked.meta.items() if k2 not in ("long_gaps",) and k2 not in meta})
@@ -364,7 +421,8 @@ def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: Corpu
         write_fap_csv(out_dir / f"{part_name}.fap.csv", seg_faps, tracked.fap_ids, fps)
         (out_dir / f"{part_name}.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
         summary.utterances.append(UtteranceRecord(part_name, dataset_of(path), speaker, len(seg_audio) / sr,
-                                                  int(b - a), meta["frames_lost"], fps, warnings))
+                                                  int(b - a), meta["frames_lost"], fps, warnings,
+                                                  meta["av_lag_s"], meta["sync_shift_s"]))
     for w in warnings:
         summary.warnings.append({"source": str(path), "warning": w})
 
@@ -379,6 +437,9 @@ def build_corpus(
     max_gap_s: float = 0.2,
     min_segment_s: float = 0.5,
     length_tolerance_s: float = 0.1,
+    sync: str = "auto",
+    neutral_scope: str = "speaker",
+    landmark_cache: str | Path | None = None,
     log: Log | None = None,
 ) -> CorpusSummary:
     """Turn recordings into a corpus folder (see the module note); returns and writes the summary.
@@ -387,11 +448,23 @@ def build_corpus(
     fap_ids : FAPs to emit; default: all the tracker supports (MediaPipe 51 52 59 60 53 54 3 4 5,
         markers 51 52 59 60 53 54; EMA what its coils support).
     neutral : "first" (paper), "most-closed", or a frame index.
+    sync : "auto" -- estimate each video's lip/audio lag and delay its FAP track by it when the
+        estimate is confident (``mouthpiece.video.sync``); "off" -- keep the recorded timing.
+        EMA is recorded in sync and never shifted.
+    neutral_scope : "speaker" -- MediaPipe clips of one speaker share the neutral face and FAPU
+        (chosen over all their clips, in the canonical frame); "clip" -- each clip its own.
+        An explicit frame index always applies per clip.
+    landmark_cache : folder keeping the MediaPipe landmarks per video (``NAME.npz``), so that
+        rebuilding with other options does not track again.
     """
     if tracker not in ("mediapipe", "markers"):
         raise InputError(f"tracker must be 'mediapipe' or 'markers', got {tracker!r}")
     if not (neutral in ("first", "most-closed") or (isinstance(neutral, int) and neutral >= 0)):
         raise InputError(f"neutral must be 'first', 'most-closed' or a frame index >= 0, got {neutral!r}")
+    if sync not in ("auto", "off"):
+        raise InputError(f"sync must be 'auto' or 'off', got {sync!r}")
+    if neutral_scope not in ("speaker", "clip"):
+        raise InputError(f"neutral_scope must be 'speaker' or 'clip', got {neutral_scope!r}")
     if fap_ids is not None:
         from ..faps import fap as _check_fap
 
@@ -405,6 +478,14 @@ def build_corpus(
     if not paths and not missing:
         summary.failures.append({"source": ", ".join(map(str, sources)), "reason": "no recordings found"})
     names = Counter(utterance_name(p) for p in paths)
+    write = dict(length_tolerance_s=length_tolerance_s, min_segment_s=min_segment_s, sync=sync)
+
+    def failed(i: int, path: Path, exc: Exception) -> None:
+        reason = str(exc) if isinstance(exc, MouthpieceError) else f"{type(exc).__name__}: {exc}"
+        summary.failures.append({"source": str(path), "reason": reason})
+        log(f"[{i}/{len(paths)}] {path.name}: FAILED: {reason}")
+
+    pending: dict[str, list[Frontal]] = {}  # MediaPipe videos per speaker, for phase 2
     for i, path in enumerate(paths, start=1):
         started = time.perf_counter()
         suffix = path.suffix.lower()
@@ -412,21 +493,28 @@ def build_corpus(
             summary.failures.append({"source": str(path), "reason": f"utterance name {utterance_name(path)} is not unique"})
             continue
         try:
+            what = "ok"
             if suffix in EMA_SUFFIXES:
-                tracked, kind = _track_ema(path, fap_ids, neutral), ("haskins" if suffix == ".mat" else "mocha")
+                tracked = _track_ema(path, fap_ids, neutral)
+                _write_recording(path, tracked, out_dir, summary, source="haskins" if suffix == ".mat" else "mocha",
+                                 **write)
+            elif tracker == "markers":
+                _write_recording(path, _track_marker_video(path, fap_ids, neutral, max_gap_s), out_dir, summary,
+                                 source="video", **write)
             else:
-                tracked, kind = _track_video(path, tracker, fap_ids, neutral, max_gap_s), "video"
-            _write_recording(path, tracked, out_dir, summary, source=kind,
-                             length_tolerance_s=length_tolerance_s, min_segment_s=min_segment_s)
-        except MouthpieceError as exc:
-            summary.failures.append({"source": str(path), "reason": str(exc)})
-            log(f"[{i}/{len(paths)}] {path.name}: FAILED: {exc}")
-            continue
+                pending.setdefault(speaker_id(path), []).append(_frontal_video(path, max_gap_s, landmark_cache))
+                what = "tracked and frontalised"
         except Exception as exc:  # noqa: BLE001 - one bad file must not stop the corpus
-            summary.failures.append({"source": str(path), "reason": f"{type(exc).__name__}: {exc}"})
-            log(f"[{i}/{len(paths)}] {path.name}: FAILED ({type(exc).__name__}): {exc}")
+            failed(i, path, exc)
             continue
-        log(f"[{i}/{len(paths)}] {path.name}: ok ({time.perf_counter() - started:.1f} s)")
+        log(f"[{i}/{len(paths)}] {path.name}: {what} ({time.perf_counter() - started:.1f} s)")
+    for speaker, clips in pending.items():
+        tracked = _mediapipe_tracked(clips, fap_ids, neutral, neutral_scope)
+        for clip, one in zip(clips, tracked):
+            try:
+                _write_recording(clip.path, one, out_dir, summary, source="video", **write)
+            except Exception as exc:  # noqa: BLE001
+                failed(paths.index(clip.path) + 1, clip.path, exc)
     (out_dir / "corpus.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n", encoding="utf-8")
     return summary
 
@@ -467,6 +555,12 @@ def add_corpus_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--min-segment", type=float, default=0.5, help="drop tracked parts shorter than this (s)")
     p.add_argument("--length-tolerance", type=float, default=0.1,
                    help="report audio/video length differences above this (s); both are trimmed to the shorter")
+    p.add_argument("--sync", choices=["auto", "off"], default="auto",
+                   help="auto: delay each video's FAP track by its measured lip/audio lag when confident")
+    p.add_argument("--neutral-scope", choices=["speaker", "clip"], default="speaker",
+                   help="speaker: one neutral face and FAPU per speaker over all their clips (MediaPipe)")
+    p.add_argument("--landmark-cache", default=None,
+                   help="folder to keep MediaPipe landmarks in (NAME.npz) so rebuilds skip the tracking")
     p.set_defaults(func=cmd_corpus_build)
     return p
 
@@ -476,7 +570,7 @@ def cmd_corpus_build(args: argparse.Namespace) -> int:
     summary = build_corpus(
         args.sources, args.output, tracker=args.tracker, fap_ids=args.faps, neutral=args.neutral,
         max_gap_s=args.max_gap, min_segment_s=args.min_segment, length_tolerance_s=args.length_tolerance,
-        log=lambda m: print(m, file=sys.stderr),
+        sync=args.sync, neutral_scope=args.neutral_scope, landmark_cache=args.landmark_cache, log=lambda m: print(m, file=sys.stderr),
     )
     print(summary.format())
     print(f"summary written to {Path(args.output) / 'corpus.json'}")

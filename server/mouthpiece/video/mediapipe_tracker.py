@@ -36,6 +36,7 @@ import numpy as np
 
 from ..errors import InputError, MouthpieceError
 from ..faps import Fapu, fap_values
+from .canonical import canonical_face
 
 WORKER = Path(__file__).with_name("_mediapipe_worker.py")
 N_LANDMARKS = 468
@@ -51,6 +52,7 @@ LANDMARK_POINTS: dict[str, int] = {
     "2.1": 152,  # chin
 }
 NOSE_BASE = 2
+NOSTRILS = (98, 327)  # the nostrils' line for MNS0 (as the browser client)
 EYE_OUTER = (33, 263)  # subject's right / left outer eye corner
 STABLE_LANDMARKS: tuple[int, ...] = (
     10, 151, 9, 8, 168, 6, 197, 195, 5, 4,  # forehead midline, nose bridge, nose tip
@@ -152,33 +154,54 @@ def similarity_transform(source: np.ndarray, target: np.ndarray) -> tuple[float,
     return scale, rotation, translation
 
 
-def align_to_reference(landmarks: np.ndarray, reference: int, stable: Sequence[int] = STABLE_LANDMARKS) -> np.ndarray:
-    """Remove rigid head motion and scale: every frame mapped onto frame ``reference``.
+def frontalise(landmarks: np.ndarray, canonical: np.ndarray | None = None,
+               stable: Sequence[int] = STABLE_LANDMARKS) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame mapped into ONE fixed frame: MediaPipe's canonical face (cm, x right, y down).
 
-    landmarks : np.ndarray [shape=(n_frames, n_landmarks, 3)], NaN rows for lost frames.
-    Returns the aligned landmarks, then rolled so that the reference's outer eye corners lie on
-    a horizontal line (about the reference's centre of the stable set).  Lost frames stay NaN.
+    Per frame, the similarity transform (scale, 3-D rotation, translation; Umeyama) that best maps
+    the frame's *stable* landmarks onto the canonical face's is applied to all its landmarks, so
+    head yaw, pitch, roll, distance and position are undone and clips of one speaker (and of
+    different speakers) share a frame.  ``landmarks`` (n_frames, n_landmarks, 3) must have
+    isotropic axes (pixels for x, y and z -- the worker scales MediaPipe's normalised x by the
+    width, y by the height, z by the width).  Returns the aligned landmarks (NaN for lost
+    frames) and the rms residual of the stable landmarks per frame (cm).
     """
     landmarks = np.asarray(landmarks, dtype=float)
     if landmarks.ndim != 3 or landmarks.shape[2] != 3:
         raise InputError(f"landmarks must be (n_frames, n_landmarks, 3), got {landmarks.shape}")
+    if canonical is None:
+        canonical = canonical_face()
     stable = list(stable)
-    target = landmarks[reference, stable]
-    if not np.all(np.isfinite(target)):
-        raise InputError(f"reference frame {reference} has no face")
+    target = np.asarray(canonical, dtype=float)[stable]
     out = np.full_like(landmarks, np.nan)
+    residual = np.full(len(landmarks), np.nan)
     for k in range(len(landmarks)):
         source = landmarks[k, stable]
         if not np.all(np.isfinite(source)):
             continue
         s, r, t = similarity_transform(source, target)
         out[k] = s * landmarks[k] @ r.T + t
-    # Level the eyes of the reference (in-plane roll) so that "vertical" is the face's vertical.
+        residual[k] = np.sqrt(np.mean(np.sum((out[k, stable] - target) ** 2, axis=1)))
+    return out, residual
+
+
+def align_to_reference(landmarks: np.ndarray, reference: int, stable: Sequence[int] = STABLE_LANDMARKS) -> np.ndarray:
+    """Every frame mapped onto frame ``reference`` of the same clip (the old, per-clip frame).
+
+    Kept for comparison (docs/capture.md): its frame depends on the reference frame's head pose,
+    so two clips of one speaker are measured in different frames.  Use ``frontalise``.
+    """
+    landmarks = np.asarray(landmarks, dtype=float)
+    if landmarks.ndim != 3 or landmarks.shape[2] != 3:
+        raise InputError(f"landmarks must be (n_frames, n_landmarks, 3), got {landmarks.shape}")
+    if not np.all(np.isfinite(landmarks[reference, list(stable)])):
+        raise InputError(f"reference frame {reference} has no face")
+    out, _ = frontalise(landmarks, landmarks[reference], stable)
     right_eye, left_eye = out[reference, EYE_OUTER[0], :2], out[reference, EYE_OUTER[1], :2]
     angle = np.arctan2(left_eye[1] - right_eye[1], left_eye[0] - right_eye[0])
     c, s_ = np.cos(-angle), np.sin(-angle)
     roll = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-    centre = out[reference, stable].mean(axis=0)
+    centre = out[reference, list(stable)].mean(axis=0)
     return (out - centre) @ roll.T + centre
 
 
@@ -191,7 +214,7 @@ def choose_neutral(landmarks: np.ndarray, neutral: NeutralChoice = "first") -> i
     """Index of the neutral frame: "first" (first frame with a face; the paper's choice),
     "most-closed" (smallest inner-lip gap relative to mouth width), or an explicit index."""
     found = np.all(np.isfinite(landmarks[:, STABLE_LANDMARKS, :]), axis=(1, 2)) & np.all(
-        np.isfinite(landmarks[:, list(LANDMARK_POINTS.values()) + [NOSE_BASE], :]), axis=(1, 2))
+        np.isfinite(landmarks[:, list(LANDMARK_POINTS.values()) + list(NOSTRILS), :]), axis=(1, 2))
     if not found.any():
         raise InputError("no frame has a face")
     if isinstance(neutral, (int, np.integer)) and not isinstance(neutral, bool):
@@ -236,6 +259,75 @@ def fill_short_gaps(landmarks: np.ndarray, fps: float, max_gap_s: float = 0.2) -
     return landmarks, long_runs
 
 
+def neutral_of(frame: np.ndarray) -> tuple[dict[str, np.ndarray], Fapu]:
+    """Feature points (x, y) and FAPU of one frontalised neutral frame (468, 3).
+
+    MW0 = |8.3 - 8.4|; MNS0 = the nostrils' line (mean y of landmarks 98 / 327) to the corners' line.
+    """
+    points = {name: frame[i, :2].copy() for name, i in LANDMARK_POINTS.items()}
+    nose_y = float(np.mean(frame[list(NOSTRILS), 1]))
+    return points, Fapu.from_neutral(points["8.3"], points["8.4"], nose_y)
+
+
+def faps_against(aligned: np.ndarray, neutral_points: dict[str, np.ndarray], fapu: Fapu,
+                 fap_ids: Sequence[int] = MARKERLESS_FAPS) -> np.ndarray:
+    """FAPs (paper Table 2) of frontalised landmarks against a given neutral face."""
+    points = {name: aligned[:, i, :2] for name, i in LANDMARK_POINTS.items()}
+    return fap_values(points, fapu, list(fap_ids), neutral=neutral_points, y_down=True)
+
+
+@dataclass
+class FrontalTrack:
+    """One clip's landmarks in the canonical frame, short gaps filled."""
+
+    aligned: np.ndarray  # (n, 468, 3) cm, x right, y down; NaN in long gaps
+    residual: np.ndarray  # (n,) rms stable-landmark fit residual, cm
+    times: np.ndarray
+    fps: float
+    frames: int
+    frames_lost: int  # frames with no face in the raw tracking (before gap filling)
+    long_gaps: list[tuple[int, int]] = field(default_factory=list)
+
+
+def frontalise_track(track: LandmarkTrack, *, max_gap_s: float = 0.2,
+                     canonical: np.ndarray | None = None) -> FrontalTrack:
+    """Raw worker landmarks -> gaps filled -> canonical frame (``frontalise``)."""
+    raw = np.asarray(track.landmarks, dtype=float)
+    if raw.ndim != 3 or raw.shape[1:] != (N_LANDMARKS, 3):
+        raise InputError(f"landmarks must be (n_frames, {N_LANDMARKS}, 3), got {raw.shape}")
+    frames_lost = int(np.sum(~np.all(np.isfinite(raw), axis=(1, 2))))
+    if frames_lost == len(raw):
+        raise InputError(f"no face found in any of the {len(raw)} frames")
+    filled, long_gaps = fill_short_gaps(raw, track.fps, max_gap_s)
+    aligned, residual = frontalise(filled, canonical)
+    return FrontalTrack(aligned, residual, np.asarray(track.times, float), track.fps, len(raw), frames_lost, long_gaps)
+
+
+def speaker_neutral(clips: Sequence[np.ndarray], neutral: NeutralChoice = "most-closed") -> tuple[int, int]:
+    """(clip, frame) of a speaker's neutral face over all their frontalised clips.
+
+    "most-closed": the frame with the smallest inner-lip gap / mouth width over every clip;
+    "first": the first frame with a face of the first clip; an index: that frame of the first clip.
+    """
+    if not clips:
+        raise InputError("no clips to choose a neutral face from")
+    if neutral == "most-closed":
+        best = (np.inf, 0, 0)
+        for c, aligned in enumerate(clips):
+            try:
+                k = choose_neutral(aligned, "most-closed")
+            except InputError:
+                continue
+            width = np.linalg.norm(aligned[k, LANDMARK_POINTS["8.3"]] - aligned[k, LANDMARK_POINTS["8.4"]])
+            ratio = float(lip_gap(aligned[k:k + 1])[0] / width)
+            if ratio < best[0]:
+                best = (ratio, c, k)
+        if not np.isfinite(best[0]):
+            raise InputError("no frame of any clip has a face")
+        return best[1], best[2]
+    return 0, choose_neutral(clips[0], neutral)
+
+
 @dataclass
 class LipTracking:
     """FAP tracks from a markerless tracking run."""
@@ -243,12 +335,12 @@ class LipTracking:
     faps: np.ndarray  # (n_frames, len(fap_ids)) FAPU, NaN in long gaps
     fap_ids: tuple[int, ...]
     fps: float
-    fapu: Fapu  # in pixels of the aligned neutral face
+    fapu: Fapu  # in cm of the canonical face
     neutral: int
     frames: int
     frames_lost: int  # frames with no face in the raw tracking (before gap filling)
     long_gaps: list[tuple[int, int]] = field(default_factory=list)
-    points: dict[str, np.ndarray] = field(default_factory=dict)  # aligned (x, y) feature points
+    points: dict[str, np.ndarray] = field(default_factory=dict)  # frontalised (x, y) feature points
 
 
 def landmarks_to_faps(
@@ -257,24 +349,16 @@ def landmarks_to_faps(
     *,
     neutral: NeutralChoice = "first",
     max_gap_s: float = 0.2,
+    canonical: np.ndarray | None = None,
 ) -> LipTracking:
-    """Head-motion-free FAP tracks from raw landmarks (see the module note for the steps)."""
-    raw = np.asarray(track.landmarks, dtype=float)
-    if raw.ndim != 3 or raw.shape[1:] != (N_LANDMARKS, 3):
-        raise InputError(f"landmarks must be (n_frames, {N_LANDMARKS}, 3), got {raw.shape}")
-    frames_lost = int(np.sum(~np.all(np.isfinite(raw), axis=(1, 2))))
-    if frames_lost == len(raw):
-        raise InputError(f"no face found in any of the {len(raw)} frames")
-    filled, long_gaps = fill_short_gaps(raw, track.fps, max_gap_s)
-    first = choose_neutral(filled, "first")
-    aligned = align_to_reference(filled, first)
-    index = choose_neutral(aligned, neutral)
-    if index != first:
-        aligned = align_to_reference(filled, index)
-    points = {name: aligned[:, i, :2] for name, i in LANDMARK_POINTS.items()}
-    fapu = Fapu.from_neutral(points["8.3"][index], points["8.4"][index], float(aligned[index, NOSE_BASE, 1]))
-    faps = fap_values(points, fapu, list(fap_ids), neutral=index, y_down=True)
-    return LipTracking(faps, tuple(fap_ids), track.fps, fapu, index, len(raw), frames_lost, long_gaps, points)
+    """FAP tracks of one clip on its own: frontalised, neutral chosen within the clip."""
+    front = frontalise_track(track, max_gap_s=max_gap_s, canonical=canonical)
+    index = choose_neutral(front.aligned, neutral)
+    neutral_points, fapu = neutral_of(front.aligned[index])
+    faps = faps_against(front.aligned, neutral_points, fapu, fap_ids)
+    points = {name: front.aligned[:, i, :2] for name, i in LANDMARK_POINTS.items()}
+    return LipTracking(faps, tuple(fap_ids), track.fps, fapu, index, front.frames, front.frames_lost,
+                       front.long_gaps, points)
 
 
 def track_video(video: str | Path, fap_ids: Sequence[int] = MARKERLESS_FAPS, *, neutral: NeutralChoice = "first",
