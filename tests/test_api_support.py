@@ -88,12 +88,17 @@ def cleanup_cache() -> None:
 class LiveServer:
     """A real uvicorn server for ``settings`` on a free loopback port, in a background thread."""
 
-    def __init__(self, settings: Settings, **uvicorn_overrides) -> None:
+    def __init__(self, settings: Settings, *, sndbuf: int | None = None, rcvbuf: int | None = None,
+                 **uvicorn_overrides) -> None:
         import uvicorn
 
         self.settings = settings
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if sndbuf is not None:  # accepted sockets inherit it: a small kernel send buffer (no autotuning)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
+        if rcvbuf is not None:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.server = uvicorn.Server(uvicorn_config(settings, host="127.0.0.1", port=self.port,

@@ -45,6 +45,8 @@ class Settings(BaseSettings):
     max_audio_chunk_samples: int = Field(MAX_AUDIO_CHUNK_SAMPLES, ge=1, le=MAX_AUDIO_CHUNK_SAMPLES)
     send_queue_frames: int = Field(256, ge=1, description="WebSocket messages queued for a client before it "
                                                           "counts as too slow and is disconnected")
+    send_timeout_s: float = Field(5.0, gt=0, description="how long a full send queue may stay full before the "
+                                                          "client counts as too slow")
     end_grace_s: float = Field(0.25, ge=0, description="after End, how long a client's stray messages are "
                                                        "still read (and answered with an error)")
     redis_url: str | None = Field(None, description="Redis for cross-instance rooms (later); None = in-process")

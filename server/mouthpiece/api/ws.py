@@ -9,8 +9,10 @@ Everything the client can get wrong becomes ``Error{code, message}`` followed by
 
 Backpressure: outgoing messages go through a bounded queue (``Settings.send_queue_frames`` WebSocket
 messages) drained by one sender task. The sender blocks when the transport's buffer is full (the client does
-not read); once the queue is full too, the client is disconnected with ``TOO_SLOW`` (4012). Memory per
-connection is bounded by the queue plus the transport's 64 KiB high-water mark.
+not read). When the queue is full the receive loop waits for room (which also stops reading the client's
+audio: TCP pushes back on a client that sends faster than real time); if no room appears within
+``Settings.send_timeout_s`` the client is disconnected with ``TOO_SLOW`` (4012). Memory per connection is
+bounded by the queue plus the transport's 64 KiB high-water mark.
 
 ``session.push`` runs inline on the event loop: one 10-100 ms chunk costs well under a millisecond
 (benchmarks/ws_load.py measures it), less than a thread-pool hand-off.
@@ -136,18 +138,26 @@ class Connection:
         except BaseException as exc:  # the socket died; the receive side sees the disconnect
             self._send_failed = exc
 
-    def enqueue(self, message: pb.ServerMessage) -> None:
+    async def enqueue(self, message: pb.ServerMessage) -> None:
+        """Queue a message for the sender; wait (bounded) while the queue is full, then give up: TOO_SLOW."""
         if self._send_failed is not None:
             raise _Disconnected(None)
         data = codec.encode_message(message)
         try:
             self.queue.put_nowait(data)
+            return
         except asyncio.QueueFull:
+            pass
+        timeout = self.settings.send_timeout_s
+        try:
+            async with asyncio.timeout(timeout):
+                await self.queue.put(data)
+        except TimeoutError:
             raise WireError(ErrorCode.TOO_SLOW, f"the client is not reading its FAP frames: "
-                                                f"{self.queue.qsize()} messages are waiting to be sent (limit "
-                                                f"{self.queue.maxsize})") from None
+                                                f"{self.queue.qsize()} messages have waited {timeout:g} s to be "
+                                                f"sent (limit {self.queue.maxsize})") from None
 
-    def emit(self, block) -> None:
+    async def emit(self, block) -> None:
         n = len(block)
         if n == 0:
             return
@@ -157,19 +167,30 @@ class Connection:
         values = np.asarray(block.values)
         for start in range(0, n, codec.MAX_FAP_FRAMES_PER_MESSAGE):
             part = values[start:start + codec.MAX_FAP_FRAMES_PER_MESSAGE]
-            self.enqueue(pb.ServerMessage(faps=self.encoder.encode(part)))
+            await self.enqueue(pb.ServerMessage(faps=self.encoder.encode(part)))
         self.frames_out += n
 
-    async def drain(self, timeout: float) -> None:
-        """Let the sender finish what is queued, then stop it."""
+    async def drain(self, timeout: float) -> bool:
+        """Let the sender finish what is queued, then stop it. True if everything was sent.
+
+        Gives up when the sender makes no progress for ``timeout`` seconds (the client stopped reading).
+        """
         if self.sender is None:
-            return
+            return True
         try:
-            self.queue.put_nowait(_SENTINEL)
-            async with asyncio.timeout(timeout):
-                await asyncio.shield(self.sender)
-        except (asyncio.QueueFull, TimeoutError):
-            pass
+            try:
+                self.queue.put_nowait(_SENTINEL)
+            except asyncio.QueueFull:
+                async with asyncio.timeout(timeout):
+                    await self.queue.put(_SENTINEL)
+            while not self.sender.done():
+                before = self.bytes_out
+                done, _ = await asyncio.wait({self.sender}, timeout=timeout)
+                if not done and self.bytes_out == before:
+                    return False
+            return self._send_failed is None
+        except TimeoutError:
+            return False
         finally:
             await self.stop_sender()
 
@@ -195,7 +216,7 @@ class Connection:
             msg = await self.receive()
             case = msg.WhichOneof("message")
             if case == "audio":
-                self.on_audio(msg.audio)
+                await self.on_audio(msg.audio)
             elif case == "end":
                 await self.on_end()
                 return
@@ -247,16 +268,18 @@ class Connection:
             "model": model_id, "fap_rate": fmt.fap_rate, "latency_ms": round(session.latency_ms, 1),
             "client": _client(self.ws)}})
 
-    def on_audio(self, chunk: pb.AudioChunk) -> None:
+    async def on_audio(self, chunk: pb.AudioChunk) -> None:
         self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
-        self.emit(self.session.push(codec.unpack_pcm16(chunk.samples)))
+        await self.emit(self.session.push(codec.unpack_pcm16(chunk.samples)))
 
     async def on_end(self) -> None:
-        self.emit(self.session.flush())
-        self.enqueue(pb.ServerMessage(end=pb.End()))
-        await self.drain(timeout=self.settings.idle_timeout_s)
-        if self._send_failed is not None:
-            raise _Disconnected(None)
+        await self.emit(self.session.flush())
+        await self.enqueue(pb.ServerMessage(end=pb.End()))
+        if not await self.drain(timeout=self.settings.send_timeout_s):
+            if self._send_failed is not None:
+                raise _Disconnected(None)
+            raise WireError(ErrorCode.TOO_SLOW, f"the client stopped reading before the last FAP frames and End "
+                                                f"were sent ({self.queue.qsize()} messages waiting)")
         # The stream is over; a message the client still sends is a protocol error, not silently dropped.
         try:
             msg = await self.receive(timeout=self.settings.end_grace_s)
