@@ -19,7 +19,17 @@ CAPTURE_PINS  := mediapipe==0.10.21 numpy==1.26.4 protobuf==4.25.9 opencv-python
   pycparser==3.12 pyparsing==3.3.3 python-dateutil==4.0.0 sentencepiece==0.2.3 sounddevice==0.5.6 \
   tzdata==2026.6
 
+# MediaPipe's canonical face model (the frame every face is frontalised into) is not in the
+# Python wheel; the npm package @mediapipe/face_mesh ships it.  The tracker reads it from
+# client/node_modules when the client is installed, else from $(FACE_MESH_DIR), unpacked here.
+FACE_MESH_PKG := @mediapipe/face_mesh@0.4.1657299874
+FACE_MESH_DIR := $(CAPTURE_VENV)/face_mesh
+
 .PHONY: capture-env
+
+$(FACE_MESH_DIR)/package/face_mesh_solution_packed_assets.data:
+	mkdir -p $(FACE_MESH_DIR)
+	cd $(FACE_MESH_DIR) && npm pack --silent $(FACE_MESH_PKG) >/dev/null && tar xzf mediapipe-face_mesh-*.tgz && rm -f mediapipe-face_mesh-*.tgz
 
 $(CAPTURE_STAMP): mk/capture.mk
 	$(PYTHON) -m venv $(CAPTURE_VENV)
@@ -28,4 +38,4 @@ $(CAPTURE_STAMP): mk/capture.mk
 	$(CAPTURE_VENV)/bin/python -c "import mediapipe, cv2, numpy; mediapipe.solutions.face_mesh.FaceMesh(static_image_mode=True).close()"
 	touch $@
 
-capture-env: $(CAPTURE_STAMP)
+capture-env: $(CAPTURE_STAMP) $(FACE_MESH_DIR)/package/face_mesh_solution_packed_assets.data

@@ -68,7 +68,7 @@ def test_marker_corpus_with_bad_input(tmp_path: Path, rng: np.random.Generator) 
     lost_frames, lost_audio = marker_clip(rng, 100, hide=slice(40, 60))  # markers hidden 0.8 s
     write_av(src / "lost.avi", lost_frames, lost_audio)
     out = tmp_path / "corpus"
-    summary = build_corpus([src, tmp_path / "nowhere"], out, tracker="markers")
+    summary = build_corpus([src, tmp_path / "nowhere"], out, tracker="markers", sync="off")
 
     failures = {Path(f["source"]).name: f["reason"] for f in summary.failures}
     assert set(failures) == {"silent_film.avi", "corrupt.mp4", "nowhere"}, failures
@@ -119,7 +119,9 @@ def test_cli_parser_and_handler(tmp_path: Path, rng: np.random.Generator, capsys
 
 
 def test_speaker_ids_follow_the_data_naming() -> None:
-    assert speaker_id(Path("/d/av/grid/bbaf2n.mpg")) == "grid"
+    # the GRID clips show different people; only ``idN_`` names carry the speaker
+    assert speaker_id(Path("/d/av/grid/bbaf2n.mpg")) == "grid_bbaf2n"
+    assert speaker_id(Path("/d/av/grid/id2_vcd_swwp2s.mpg")) == "grid_s2"
     assert speaker_id(Path("/d/av/styletalk/Obama_clip2.mp4")) == "obama"
     assert speaker_id(Path("/d/av/styletalk/KristiNoem.mp4")) == "kristinoem"
     assert speaker_id(Path("/d/av/voxceleb2/00010.mp4")) == "voxceleb2_00010"
@@ -167,9 +169,33 @@ def test_mediapipe_corpus_on_real_clips_with_bad_input(shared_data: Path, tmp_pa
     assert "no face found in any of the 30 frames" in failures["noface.avi"]
     assert sorted(u.name for u in summary.utterances) == ["grid_bbaf2n", "lrs2_00001"]
     meta = json.loads((tmp_path / "corpus" / "grid_bbaf2n.json").read_text())
-    assert meta["frames_lost"] == 0 and meta["fps"] == 25.0 and meta["fapu"]["unit"] == "px"
+    assert meta["frames_lost"] == 0 and meta["fps"] == 25.0 and meta["fapu"]["unit"] == "cm"
     assert 0.0 <= meta["av_lag_s"] <= 0.12 or meta["av_lag_s"] == pytest.approx(-0.04), meta["av_lag_s"]
     _, values, ids = read_fap_csv(tmp_path / "corpus" / "grid_bbaf2n.fap.csv")
     assert ids[:4] == [51, 52, 59, 60] and np.ptp(values[:, 1]) > 100  # the lower lip really moves
     for utterance in list_corpus(tmp_path / "corpus"):
         load_observations(utterance, FeatureConfig.paper(), [51, 52, 59, 60])
+
+
+@pytest.mark.skipif(not CAPTURE_OK, reason=CAPTURE_WHY)
+def test_mediapipe_corpus_on_two_grid_clips_with_sync_and_cache(shared_data: Path, tmp_path: Path) -> None:
+    grid = shared_data / "av" / "grid"
+    sources = [grid / "lwbsza.mpg", grid / "sbwe5n.mpg"]
+    summary = build_corpus(sources, tmp_path / "corpus", neutral="most-closed", landmark_cache=tmp_path / "lm")
+    assert not summary.failures and sorted(u.name for u in summary.utterances) == ["grid_lwbsza", "grid_sbwe5n"]
+    assert sorted(summary.speakers) == ["grid_lwbsza", "grid_sbwe5n"]
+    assert sorted(p.name for p in (tmp_path / "lm").iterdir()) == ["grid_lwbsza.npz", "grid_sbwe5n.npz"]
+    for name in ("grid_lwbsza", "grid_sbwe5n"):
+        meta = json.loads((tmp_path / "corpus" / f"{name}.json").read_text())
+        assert meta["neutral_clip"] == name and meta["neutral_scope"] == "speaker"  # one clip per speaker
+        assert meta["fapu"]["unit"] == "cm" and 2.0 < meta["fapu"]["mns0"] < 4.0  # canonical face: cm
+        assert meta["sync"] == "auto" and abs(meta["av_lag_s"]) <= 0.2 and meta["frontal_residual_cm"] < 0.6
+        _, values, ids = read_fap_csv(tmp_path / "corpus" / f"{name}.fap.csv")
+        assert np.ptp(values[:, ids.index(52)]) > 100 and np.all(np.isfinite(values))
+    # a rebuild from the cache gives the same tracks without tracking again
+    again = build_corpus(sources, tmp_path / "again", neutral="most-closed", sync="off", landmark_cache=tmp_path / "lm")
+    assert len(again.utterances) == 2 and all(u.sync_shift_s == 0.0 for u in again.utterances)
+    a = read_fap_csv(tmp_path / "again" / "grid_lwbsza.fap.csv")[1]
+    b = read_fap_csv(tmp_path / "corpus" / "grid_lwbsza.fap.csv")[1]
+    if not summary.utterances[0].sync_shift_s:
+        np.testing.assert_allclose(a, b)

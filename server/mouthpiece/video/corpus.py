@@ -502,7 +502,8 @@ def build_corpus(
                 _write_recording(path, _track_marker_video(path, fap_ids, neutral, max_gap_s), out_dir, summary,
                                  source="video", **write)
             else:
-                pending.setdefault(speaker_id(path), []).append(_frontal_video(path, max_gap_s, landmark_cache))
+                frontal = _frontal_video(path, max_gap_s, landmark_cache)
+                pending.setdefault(speaker_id(path), []).append(frontal)
                 what = "tracked and frontalised"
         except Exception as exc:  # noqa: BLE001 - one bad file must not stop the corpus
             failed(i, path, exc)

@@ -7,16 +7,19 @@ landmarks to an ``.npz``; everything else happens here, in the main environment.
 
 Post-processing, all pure functions:
 
-1. ``align_to_reference``: per frame, the similarity transform (scale, 3-D rotation,
-   translation; Umeyama/Kabsch) that best maps the *stable* landmarks -- forehead, nose bridge
-   and tip, eye corners, cheekbones; never lips or jaw -- onto the reference (neutral) frame is
-   applied to all 468 landmarks.  What remains is non-rigid motion: the lips and the jaw.
-   The reference frame is then rolled so that its outer eye corners are level.
-2. Feature points (image-like coordinates of the aligned neutral face, y down): 0 -> 8.1,
-   17 -> 8.2, 291 -> 8.3 (subject's left corner), 61 -> 8.4, 13 -> 2.2, 14 -> 2.3, 152 -> 2.1;
-   the nostrils' line at landmark 2 (the nose base between the nostrils).
-3. FAPU from the neutral frame: MW0 = |8.3 - 8.4|, MNS0 = nostrils' line to corners' line.
-4. FAPs exactly as the paper's Table 2 (``mouthpiece.faps.fap_values``).
+1. ``frontalise``: per frame, the similarity transform (scale, 3-D rotation, translation;
+   Umeyama/Kabsch) that best maps the *stable* landmarks -- forehead, nose bridge and tip, eye
+   corners, cheekbones; never lips or jaw -- onto MediaPipe's canonical face model
+   (``mouthpiece.video.canonical``; cm, image axes) is applied to all 468 landmarks.  Every clip
+   lands in the same fixed frame, so yaw and pitch no longer project the lips differently per
+   clip.  The worker's landmarks are isotropic pixels (x * width, y * height, z * width).
+2. Feature points (x, y of the frontalised face, y down): 0 -> 8.1, 17 -> 8.2, 291 -> 8.3
+   (subject's left corner), 61 -> 8.4, 13 -> 2.2, 14 -> 2.3, 152 -> 2.1; the nostrils' line
+   through landmarks 98 / 327 (as the browser client).
+3. Neutral face and FAPU: per clip (``choose_neutral``) or per speaker over all their clips
+   (``speaker_neutral``, used by the corpus build); MW0 = |8.3 - 8.4|, MNS0 = nostrils' line to
+   corners' line, both on that neutral (``neutral_of``).
+4. FAPs exactly as the paper's Table 2 against that neutral (``faps_against``).
 
 Frames without a face are NaN; gaps up to ``max_gap_s`` (0.2 s) are interpolated, longer ones
 are kept NaN and reported.
