@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..features import FeatureConfig
-from ..hmm import AudioVisualMap
+from ..hmm import AudioVisualMap, kernels
 from .offline import SynthesisOptions
 
 
@@ -58,6 +58,42 @@ class SynthesisModel:
     @property
     def n_faps(self) -> int:
         return len(self.fap_ids)
+
+    # -- the per-frame hot path (precisions prepared once) -----------------------------------
+    @cached_property
+    def _audio_density(self) -> tuple:
+        hmm = self.avmap.audio_hmm
+        N, M, D = hmm.means_.shape
+        means = np.ascontiguousarray(hmm.means_.reshape(N * M, D))
+        if hmm.covariance_type == "diag":
+            variances = np.diagonal(hmm.covars_, axis1=-2, axis2=-1).reshape(N * M, D)
+            return "diag", means, variances, None, hmm._log_weights()
+        inv_chol, log_det = kernels.cholesky_precisions(hmm.covars_.reshape(N * M, D, D))
+        return "full", means, inv_chol, log_det, hmm._log_weights()
+
+    def audio_log_frame_prob(self, audio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(log_b (T, N), log_resp (T, N, M))`` of trusted audio frames, as the audio HMM computes them."""
+        kind, means, a, b, log_weights = self._audio_density
+        if kind == "diag":
+            log_comp = kernels.log_gaussian_diag(audio, means, a)
+        else:
+            log_comp = kernels.log_gaussian_full(audio, means, inv_chol=a, log_det=b)
+        N, M = log_weights.shape
+        return kernels.log_mixture_frame_prob(log_comp.reshape(len(audio), N, M), log_weights)
+
+    def visual_for_states(self, audio: np.ndarray, states: np.ndarray, log_resp: np.ndarray) -> np.ndarray:
+        """E[v | a_t, state_t] for trusted frames (component-weighted when n_mix > 1)."""
+        avmap = self.avmap
+        if avmap.gains_.shape[1] == 1:
+            return avmap.offsets_[states, 0] + np.einsum("tva,ta->tv", avmap.gains_[states, 0], audio)
+        weights = np.zeros(log_resp.shape)
+        t = np.arange(len(states))
+        weights[t, states] = np.exp(log_resp[t, states])
+        return avmap.visual_for_weights(audio, weights)
+
+    def visual_for_posteriors(self, audio: np.ndarray, gamma: np.ndarray, log_resp: np.ndarray) -> np.ndarray:
+        """sum_i gamma_t(i) E[v | a_t, i] for trusted frames."""
+        return self.avmap.visual_for_weights(audio, gamma[:, :, None] * np.exp(log_resp))
 
     @cached_property
     def _feature_backends(self) -> dict:

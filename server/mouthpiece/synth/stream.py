@@ -96,8 +96,8 @@ class StreamSession:
             self._decoder = FixedLagViterbi(model.log_startprob, model.log_transmat, self.lag_frames)
         else:
             self._decoder = FixedLagSmoother(model.log_startprob, model.log_transmat, self.lag_frames)
-        self._pending_audio: list[np.ndarray] = []  # audio frames waiting for their decision
-        self._pending_start = 0  # feature index of the first pending audio frame
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []  # (audio, log_resp) awaiting a decision
+        self._no_visual = np.empty((0, model.avmap.n_visual))
         self._smoothed_index = 0  # feature index of the next smoothed frame
         self._next_output = 0  # sequence number of the next output frame
         self._closed = False
@@ -145,64 +145,42 @@ class StreamSession:
 
     # -- internals ----------------------------------------------------------------------------
     def _advance(self, audio: np.ndarray, final: bool) -> FapBlock:
-        avmap = self.model.avmap
-        visual = np.empty((0, avmap.n_visual))
+        model = self.model
+        decided = []
         if len(audio):
             audio = np.asarray(audio, dtype=np.float64)
-            self._pending_audio.append(audio)
-            log_b, _ = avmap.audio_log_frame_prob(audio)
-            decided = self._decide(log_b)
-        else:
-            decided = self._decide(None)
+            log_b, log_resp = model.audio_log_frame_prob(audio)
+            self._pending.append((audio, log_resp))
+            decided.append(self._decide(self._decoder.push(log_b)))
         if final:
-            decided = self._merge(decided, self._decide_flush())
-        if decided is not None:
-            visual = decided
+            decided.append(self._decide(self._decoder.flush()))
+        decided = [d for d in decided if d is not None]
+        visual = np.vstack(decided) if len(decided) > 1 else (decided[0] if decided else self._no_visual)
         smoothed = self._fir.push(visual)
         if final:
             smoothed = np.vstack([smoothed, self._fir.flush()])
         return self._emit(smoothed)
 
-    def _take_audio(self, n: int) -> np.ndarray:
-        """The oldest ``n`` pending audio frames."""
-        pending = np.vstack(self._pending_audio) if len(self._pending_audio) > 1 else self._pending_audio[0]
-        taken, rest = pending[:n], pending[n:]
-        self._pending_audio = [rest] if len(rest) else []
-        self._pending_start += n
-        return taken
+    def _take_pending(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The oldest ``n`` pending (audio, log_resp) frames, in order."""
+        if len(self._pending) == 1:
+            audio, log_resp = self._pending[0]
+        else:
+            audio = np.vstack([a for a, _ in self._pending])
+            log_resp = np.concatenate([r for _, r in self._pending])
+        rest = (audio[n:], log_resp[n:])
+        self._pending = [rest] if len(rest[0]) else []
+        return audio[:n], log_resp[:n]
 
-    def _decide(self, log_b) -> np.ndarray | None:
-        if log_b is None:
+    def _decide(self, decisions) -> np.ndarray | None:
+        """Visual frames for what the decoder committed: (t, state) pairs or posterior rows."""
+        if not len(decisions):
             return None
-        avmap = self.model.avmap
+        audio, log_resp = self._take_pending(len(decisions))
         if self.method == "viterbi":
-            committed = self._decoder.push(log_b)
-            if not committed:
-                return None
-            states = np.array([s for _, s in committed])
-            return avmap.visual_for_states(self._take_audio(len(states)), states)
-        gamma = self._decoder.push(log_b)
-        if not len(gamma):
-            return None
-        return avmap.visual_for_posteriors(self._take_audio(len(gamma)), gamma)
-
-    def _decide_flush(self) -> np.ndarray | None:
-        avmap = self.model.avmap
-        if self.method == "viterbi":
-            committed = self._decoder.flush()
-            if not committed:
-                return None
-            states = np.array([s for _, s in committed])
-            return avmap.visual_for_states(self._take_audio(len(states)), states)
-        gamma = self._decoder.flush()
-        if not len(gamma):
-            return None
-        return avmap.visual_for_posteriors(self._take_audio(len(gamma)), gamma)
-
-    @staticmethod
-    def _merge(a, b):
-        parts = [x for x in (a, b) if x is not None and len(x)]
-        return np.vstack(parts) if parts else None
+            states = np.fromiter((s for _, s in decisions), dtype=np.int64, count=len(decisions))
+            return self.model.visual_for_states(audio, states, log_resp)
+        return self.model.visual_for_posteriors(audio, decisions, log_resp)
 
     def _emit(self, smoothed: np.ndarray) -> FapBlock:
         """Keep every ``step``-th smoothed frame (feature index divisible by step)."""
