@@ -232,7 +232,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ks", default="25,50,100,200,300,400", help="client counts to try, rising")
     ap.add_argument("--seconds", type=float, default=10.0, help="audio per client per level")
-    ap.add_argument("--chunk-ms", type=float, default=20.0)
+    ap.add_argument("--chunk-ms", type=float, default=40.0)
     ap.add_argument("--fap-rate", type=float, default=25.0)
     ap.add_argument("--workers", type=int, default=3, help="client processes")
     ap.add_argument("--bundle", type=Path, help="model bundle (default: models/default, else one is built)")
@@ -275,8 +275,8 @@ def main() -> int:
                 best_rt = k
                 if r["p99"] <= 20:
                     best_target = k
-            else:
-                break
+            elif r["errors"] or r["cpu"] >= 0.95:
+                break  # saturated: higher K only gets worse
     finally:
         proc.terminate()
         try:
