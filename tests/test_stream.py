@@ -68,7 +68,9 @@ def test_long_lag_equals_offline_exactly(model, speech, method):
 def test_output_does_not_depend_on_chunking(model, speech, chunks, method):
     whole, _, _ = run_stream(StreamSession(model, method=method, lag_frames=3, backend="numpy"), speech, [])
     pieces, stamps, firsts = run_stream(StreamSession(model, method=method, lag_frames=3, backend="numpy"), speech, chunks)
-    np.testing.assert_array_equal(pieces, whole)
+    # Equal up to round-off: BLAS may sum a product of k rows in another order than one of k' rows.
+    assert pieces.shape == whole.shape
+    np.testing.assert_allclose(pieces, whole, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(stamps, np.arange(len(pieces)) * 160)
 
 

@@ -6,7 +6,7 @@ ONNX session cost milliseconds; a server does it once per model, not once per st
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -26,7 +26,7 @@ class SynthesisModel:
     avmap: AudioVisualMap
     defaults: SynthesisOptions
     lag_frames: int
-    onnx_bytes: bytes | None = None
+    onnx_bytes: bytes | None = field(default=None, repr=False)
 
     @classmethod
     def from_bundle(cls, bundle) -> SynthesisModel:
