@@ -213,6 +213,21 @@ def test_models_survive_restart(tmp_path, bundle, default_bundle):
     assert not list((tmp_path / "models" / ".incoming").iterdir())
 
 
+def test_default_model_given_as_a_directory(tmp_path, default_bundle):
+    """models/default/ holds the bundle members unzipped: it is registered, and downloads as its canonical zip."""
+    members = tmp_path / "default"
+    with zipfile.ZipFile(default_bundle) as zf:
+        zf.extractall(members)
+    settings = make_settings(tmp_path / "data", default_model_dir=members)
+    with LiveServer(settings) as srv, httpx.Client(base_url=srv.http, timeout=60) as c:
+        info = c.get("/api/models/default-test").json()
+        data = c.get("/api/models/default-test/bundle").content
+    assert info["default"] and info["sha256"] == hashlib.sha256(data).hexdigest()
+    from mouthpiece.bundle import load_bundle
+
+    assert load_bundle(data).id == "default-test"
+
+
 def test_interrupted_replacement_is_restored_on_start(tmp_path, bundle):
     settings = make_settings(tmp_path)
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.http, timeout=60) as c:

@@ -228,15 +228,20 @@ class Registry:
         log.info("registry ready", extra={"fields": {"models": sorted(self._entries), "dir": str(self.models_dir)}})
 
     async def register_default(self, source: Path) -> ModelInfo:
-        """Load the default model from a bundle file or directory (not copied into data_dir)."""
+        """Load the default model from a bundle file or directory (not copied into data_dir; a directory is
+        exported once to ``data_dir/default-export/{id}.mpb`` so that it can be downloaded like any bundle)."""
         bundle = await asyncio.to_thread(self.load, source)
-        if source.is_file():
-            digest, size = await asyncio.to_thread(sha256_file, source)
-        else:
-            digest, size = "", sum(p.stat().st_size for p in source.rglob("*") if p.is_file())
         check_model_id(str(bundle.id))
+        mtime = source.stat().st_mtime
+        if source.is_dir():  # a directory of members: serve its canonical zip (what `mouthpiece export` writes)
+            from mouthpiece.bundle import export_bundle  # noqa: PLC0415
+
+            out = self.models_dir.parent / "default-export" / f"{bundle.id}.mpb"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            source = await asyncio.to_thread(export_bundle, source, out)
+        digest, size = await asyncio.to_thread(sha256_file, source)
         info = describe_bundle(bundle, size_bytes=size, sha256=digest, default=True,
-                               uploaded_at=_dt.datetime.fromtimestamp(source.stat().st_mtime, _dt.UTC)
+                               uploaded_at=_dt.datetime.fromtimestamp(mtime, _dt.UTC)
                                .isoformat(timespec="seconds").replace("+00:00", "Z"))
         if info.id in self._entries and not self._entries[info.id].info.default:
             log.warning("stored model %s is shadowed by the default model of the same id", info.id)
