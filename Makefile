@@ -26,7 +26,9 @@ client: $(CLIENT_STAMP)
 
 ## run: set up and start the product on the default model
 run: setup client
-	$(BIN)/mouthpiece serve
+	@test -s data/api-token || (mkdir -p data && $(BIN)/python -c "import secrets; print(secrets.token_urlsafe(24))" > data/api-token)
+	@echo "API token for model uploads: data/api-token"
+	MOUTHPIECE_API_TOKEN="$$(cat data/api-token)" $(BIN)/mouthpiece serve
 
 ## test: set up and run all test suites
 test: setup client capture-env test-python test-client

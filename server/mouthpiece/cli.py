@@ -178,9 +178,19 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from .api import serve
+    from pydantic import ValidationError
 
-    return serve(host=args.host, port=args.port) or 0
+    from .api.server import serve, settings_from_args
+
+    try:
+        settings = settings_from_args(args)
+    except ValidationError as exc:
+        for err in exc.errors():
+            where = ".".join(str(x) for x in err.get("loc", ())) or "settings"
+            print(f"mouthpiece serve: refusing to start: {where}: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr)
+        return 2
+    serve(settings)
+    return 0
 
 
 # -- parser -----------------------------------------------------------------------------------------
@@ -239,9 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer iterations and settings")
     p.set_defaults(func=cmd_experiment)
 
-    p = sub.add_parser("serve", help="run the HTTP/WebSocket server")
-    p.add_argument("--host", default=None)
-    p.add_argument("--port", type=int, default=None)
+    from .api.server import add_serve_arguments
+
+    p = add_serve_arguments(sub.add_parser("serve", help="run the HTTP/WebSocket server"))
     p.set_defaults(func=cmd_serve)
 
     try:
