@@ -235,12 +235,13 @@ def test_numpy_streaming_is_exactly_chunking_invariant(backends, sizes, n, confi
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(sizes=chunk_sizes, n=st.integers(160, 3000), config_name=st.sampled_from(["paper", "c0_delta2"]))
-def test_onnx_streaming_is_exactly_chunking_invariant(backends, sizes, n, config_name):
+def test_onnx_streaming_is_chunking_invariant_to_round_off(backends, sizes, n, config_name):
     config = STREAM_CONFIGS[config_name]
     y = stream_signal(n, seed=n)
     stream = StreamingFeatures(config, backend=backends[config_name]["onnx"])
     whole = stream.process(y)
-    np.testing.assert_array_equal(push_in_chunks(stream, y, sizes), whole)
+    # one onnxruntime run per push: GEMM blocking may flip the last float32 bit between chunkings
+    np.testing.assert_allclose(push_in_chunks(stream, y, sizes), whole, rtol=2e-7, atol=1e-6)
     assert np.abs(whole - mfcc(y, SR, config)).max() <= TOL
 
 

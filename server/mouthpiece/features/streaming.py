@@ -74,7 +74,13 @@ class NumpyStatic:
 
 
 class OnnxStatic:
-    """Static features with onnxruntime (the frames graph, one frame per run; float64 inside).
+    """Static features with onnxruntime (the frames graph, one run per push; float64 inside).
+
+    All frames that became ready in one push go through one run: a run costs ~50 us of fixed
+    overhead, so per-frame runs would dominate a live stream's cost.  The price is that a frame
+    may round differently in its last float32 bit depending on how many frames shared its run
+    (GEMM blocking), so ONNX streaming is chunking-invariant to round-off, not to the bit; the
+    numpy backend is bit-exact.
 
     Parameters
     ----------
@@ -93,11 +99,9 @@ class OnnxStatic:
 
     def __call__(self, frames: np.ndarray) -> np.ndarray:
         frames = np.ascontiguousarray(frames, dtype=np.float32)
-        out = np.empty((frames.shape[0], self.config.n_static), dtype=np.float64)
-        run = self.session.run
-        for i in range(frames.shape[0]):
-            out[i] = run([STATIC_OUTPUT], {FRAMES_INPUT: frames[i : i + 1]})[0][0]
-        return out
+        if frames.shape[0] == 0:
+            return np.empty((0, self.config.n_static), dtype=np.float64)
+        return np.asarray(self.session.run([STATIC_OUTPUT], {FRAMES_INPUT: frames})[0], dtype=np.float64)
 
 
 def add_deltas_window(static: np.ndarray, config: FeatureConfig, n_out: int) -> np.ndarray:
