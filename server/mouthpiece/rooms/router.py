@@ -1,0 +1,401 @@
+"""WebSocket ``/ws/classroom/{room}``: each participant's voice drives their face for everyone in the room.
+
+Conversation (binary protobuf envelopes, proto/mouthpiece/v1/stream.proto)::
+
+    C: Hello{model_id?, sample_rate, encoding}     S: Ready (the participant's model, FapStream, latency)
+    C: Join{room, display_name, role}              S: RoomState (my id, everyone else with their FapStream)
+    C: AudioChunk × N (own microphone)             S: Presence / ParticipantAudio / ParticipantFaps of the others,
+    C: Mute{muted}                                    FapFrames of my own face
+    C: Leave (or End: flush my last frames first)  S: close 1000
+
+The server runs one :class:`~mouthpiece.synth.StreamSession` per participant with the model chosen in Hello
+(the default model if none) and relays, to every other participant of the room, the AudioChunk unchanged
+(``ParticipantAudio``) and the FAP frames coded once by that speaker's :class:`~mouthpiece.wire.codec.FapEncoder`
+(``ParticipantFaps``; a keyframe is forced whenever someone joins). Messages are serialised once and shared
+by every receiver's bounded queue (see :mod:`mouthpiece.rooms.hub`): a slow receiver loses its oldest media
+messages (counted), a dead or stalled one is removed and the others get ``Presence LEFT``.
+
+While muted, the participant's audio is neither relayed nor synthesised, so the relayed audio and the FAP
+time base stay aligned (frame n depicts relayed sample n × frame_period_samples); relayed AudioChunk
+sequence numbers then jump. After Join there is no idle timeout (a listener sends nothing); dead peers are
+found by WebSocket pings and by the send stall timeout.
+
+``build_rooms_router(settings)`` returns the router with its lifespan (hub + backend + cluster); the app
+factory includes it. ``GET /api/rooms`` and ``GET /api/rooms/{room}`` show this instance's view with the
+per-receiver counters (sent, dropped, queued).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Request, WebSocket
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from mouthpiece.errors import InputError, ModelError
+from mouthpiece.rooms.backend import backend_from_url
+from mouthpiece.rooms.cluster import Cluster
+from mouthpiece.rooms.hub import Hub, Member, ParticipantInfo, RoomFullError, VoiceActivity, pump
+from mouthpiece.wire import codec
+from mouthpiece.wire import stream_pb2 as pb
+from mouthpiece.wire.codec import ErrorCode, WireError
+
+log = logging.getLogger("mouthpiece.rooms")
+
+CLOSE_TIMEOUT_S = 3.0
+
+
+class RoomOptions(BaseSettings):
+    """Classroom limits (environment ``MOUTHPIECE_ROOM_<NAME>``). The Redis URL is ``Settings.redis_url``."""
+
+    model_config = SettingsConfigDict(env_prefix="MOUTHPIECE_ROOM_", extra="forbid")
+
+    max_participants: int = Field(50, ge=1, le=10000, description="participants per room (all instances)")
+    media_queue: int = Field(64, ge=1, description="relayed audio/FAP messages queued per receiver before "
+                                                   "the oldest is dropped")
+    control_queue: int = Field(256, ge=1, description="presence messages queued per receiver before it is "
+                                                      "removed as not reading")
+    stall_timeout_s: float = Field(20.0, gt=0, description="a send blocked this long marks the receiver dead")
+    own_faps: bool = Field(True, description="send each participant the FapFrames of their own face")
+    redis_prefix: str = Field("mouthpiece:", description="prefix of every Redis key and channel")
+    heartbeat_s: float = Field(2.0, gt=0, description="instance heartbeat and presence re-sync period")
+    node_ttl_s: float = Field(8.0, gt=0, description="an instance silent this long is considered dead")
+    connect_wait_s: float = Field(1.0, ge=0, description="at start-up, wait this long for the backend")
+
+
+@dataclass
+class ResolvedModel:
+    model_id: str
+    model: Any  # mouthpiece.synth.SynthesisModel
+    name: str
+
+
+ModelProvider = Callable[[Any, str], Awaitable[ResolvedModel]]
+"""``await provider(app, model_id)`` → the resolved model; raises LookupError (unknown) or ModelError."""
+
+
+async def registry_models(app, model_id: str) -> ResolvedModel:
+    """The default provider: the api's model registry in ``app.state.registry``."""
+    registry = app.state.registry
+    resolved = registry.resolve(model_id)
+    model = await registry.get_synthesis_model(resolved)
+    return ResolvedModel(resolved, model, getattr(model, "name", resolved))
+
+
+class _Disconnected(Exception):
+    pass
+
+
+def _output_step(feature_rate: float, fap_rate: float) -> int:
+    """Decimation from the feature rate to the requested FAP rate (same rule as /ws/synthesize)."""
+    if fap_rate == 0:
+        return 1
+    if fap_rate > feature_rate + 1e-9:
+        raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {fap_rate!r} is above the model's "
+                                                        f"feature rate {feature_rate:g} fps")
+    return max(1, int(np.floor(feature_rate / fap_rate + 0.5)))
+
+
+class ClassroomConnection:
+    """One participant's socket: protocol state, their StreamSession and FapEncoder, their hub member."""
+
+    def __init__(self, ws: WebSocket, room: str, cluster: Cluster, options: RoomOptions, settings,
+                 provider: ModelProvider) -> None:
+        self.ws = ws
+        self.room = room
+        self.cluster = cluster
+        self.options = options
+        self.settings = settings
+        self.provider = provider
+        self.session = None
+        self.encoder: codec.FapEncoder | None = None
+        self.fmt: codec.FapFormat | None = None
+        self.sample_rate = 16000
+        self.model_id = ""
+        self.member: Member | None = None
+        self.vad = VoiceActivity()
+        self.expected_seq = 0
+        self.sender: asyncio.Task | None = None
+        self.runner: asyncio.Task | None = None
+        self.dead = False
+        self.bytes_in = 0
+        self.frames_out = 0
+
+    # ── receiving ──
+
+    async def receive(self, timeout: float | None) -> pb.ClientMessage:
+        try:
+            async with asyncio.timeout(timeout):
+                message = await self.ws.receive()
+        except TimeoutError:
+            raise WireError(ErrorCode.IDLE_TIMEOUT, f"no message from the client for {timeout:g} s "
+                                                    f"(idle timeout before Join)") from None
+        if message["type"] == "websocket.disconnect":
+            raise _Disconnected()
+        data = message.get("bytes")
+        if data is None:
+            data = message.get("text", "")
+        else:
+            self.bytes_in += len(data)
+            limit = self.settings.max_message_bytes
+            if len(data) > limit:
+                raise WireError(ErrorCode.MESSAGE_TOO_LARGE,
+                                f"message of {len(data)} bytes exceeds the limit of {limit} bytes")
+        return codec.decode_client_message(data, max_audio_samples=self.settings.max_audio_chunk_samples)
+
+    # ── the conversation ──
+
+    async def run(self) -> None:
+        idle = self.settings.idle_timeout_s
+        first = await self.receive(idle)
+        case = first.WhichOneof("message")
+        if case != "hello":
+            raise WireError(ErrorCode.UNEXPECTED_MESSAGE, f"the first message must be Hello, got {case}")
+        await self.start(first.hello)
+        msg = await self.receive(idle)
+        case = msg.WhichOneof("message")
+        if case != "join":
+            raise WireError(ErrorCode.UNEXPECTED_MESSAGE, f"after Ready the client must send Join, got {case}")
+        await self.join(msg.join)
+        while True:
+            msg = await self.receive(None)
+            case = msg.WhichOneof("message")
+            if case == "audio":
+                self.on_audio(msg.audio)
+                await asyncio.sleep(0)  # let the senders run between chunks that arrived in a burst
+            elif case == "mute":
+                self.on_mute(msg.mute.muted)
+            elif case == "leave":
+                await self.finish()
+                return
+            elif case == "end":
+                self.emit(self.session.flush())
+                await self.finish()
+                return
+            else:
+                raise WireError(ErrorCode.UNEXPECTED_MESSAGE,
+                                f"{case} is not accepted after Join (AudioChunk, Mute, Leave or End)")
+
+    async def start(self, hello: pb.Hello) -> None:
+        from mouthpiece.synth import StreamSession
+
+        try:
+            resolved = await self.provider(self.ws.app, hello.model_id)
+        except LookupError as exc:
+            raise WireError(ErrorCode.UNKNOWN_MODEL, str(exc).strip("'\"")) from None
+        except ModelError as exc:
+            raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {hello.model_id!r} cannot be loaded: {exc}") from None
+        model = resolved.model
+        config = model.feature_config
+        sr = int(config.sr)
+        if hello.sample_rate not in (0, sr):
+            raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE,
+                            f"Hello.sample_rate {hello.sample_rate} Hz: model {resolved.model_id!r} runs at "
+                            f"{sr} Hz; resample on the client (or send 0 to use the model's rate)")
+        feature_rate = float(config.frame_rate)
+        step = _output_step(feature_rate, hello.fap_rate)
+        try:
+            self.session = StreamSession(model, input_rate=sr, output_rate=feature_rate / step)
+            self.fmt = codec.default_fap_format(model.fap_ids, sample_rate=sr,
+                                                frame_period_samples=int(config.hop_length) * step,
+                                                keyframe_interval=max(1, int(round(feature_rate / step))))
+        except InputError as exc:
+            raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {hello.fap_rate!r}: {exc}") from None
+        self.encoder = codec.FapEncoder(self.fmt)
+        self.sample_rate, self.model_id = sr, resolved.model_id
+        ready = pb.Ready(protocol_version=codec.PROTOCOL_VERSION, model_id=resolved.model_id,
+                         model_name=resolved.name, sample_rate=sr, encoding=pb.SAMPLE_ENCODING_PCM16LE,
+                         feature_rate=feature_rate, algorithmic_latency_samples=int(self.session.latency_samples),
+                         faps=self.fmt.to_pb(), max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
+        await self.ws.send_bytes(codec.encode_message(pb.ServerMessage(ready=ready)))
+
+    async def join(self, join: pb.Join) -> None:
+        if join.room != self.room:
+            raise WireError(ErrorCode.BAD_MESSAGE, f"Join.room {join.room!r} differs from the room in the URL "
+                                                   f"{self.room!r}")
+        info = ParticipantInfo(id=0, display_name=join.display_name, role=join.role, model_id=self.model_id,
+                               audio_sample_rate=self.sample_rate, faps=self.fmt.to_pb())
+        try:
+            self.member = await self.cluster.join(self.room, info)
+        except RoomFullError as exc:
+            raise WireError(ErrorCode.ROOM_FULL, str(exc)) from None
+        self.sender = asyncio.create_task(
+            pump(self.member, self.ws.send_bytes, on_dead=self._on_dead,
+                 stall_timeout_s=self.options.stall_timeout_s), name=f"mouthpiece-room-send-{self.member.id}")
+        log.info("participant joined", extra={"fields": {
+            "room": self.room, "id": self.member.id, "name": info.display_name, "model": self.model_id,
+            "role": "teacher" if join.role == pb.ROLE_TEACHER else "student", "node": self.cluster.node}})
+
+    def on_audio(self, chunk: pb.AudioChunk) -> None:
+        self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
+        member = self.member
+        if member.info.muted or member.gone:
+            return
+        samples = codec.unpack_pcm16(chunk.samples)
+        change = self.vad.push(samples, self.sample_rate)
+        if change is not None:
+            self.cluster.update(member, speaking=change)
+        self.cluster.relay(member, codec.encode_message(pb.ServerMessage(
+            participant_audio=pb.ParticipantAudio(participant=member.id, audio=chunk))))
+        self.emit(self.session.push(samples))
+
+    def emit(self, block) -> None:
+        n = len(block)
+        if n == 0 or self.member is None:
+            return
+        member = self.member
+        if member.want_keyframe:
+            self.encoder.force_keyframe()
+            member.want_keyframe = False
+        values = np.asarray(block.values)
+        for start in range(0, n, codec.MAX_FAP_FRAMES_PER_MESSAGE):
+            faps = self.encoder.encode(values[start:start + codec.MAX_FAP_FRAMES_PER_MESSAGE])
+            self.cluster.relay(member, codec.encode_message(pb.ServerMessage(
+                participant_faps=pb.ParticipantFaps(participant=member.id, faps=faps))))
+            if self.options.own_faps:
+                member.queue.put_media(codec.encode_message(pb.ServerMessage(faps=faps)))
+        self.frames_out += n
+
+    def on_mute(self, muted: bool) -> None:
+        speaking = False if muted and self.vad.reset() is False else None
+        self.cluster.update(self.member, muted=muted, speaking=speaking)
+
+    async def finish(self) -> None:
+        """Leave the room, let the queued messages go out, close 1000."""
+        if self.member is not None:
+            self.cluster.leave(self.member, reason="left")
+        if self.sender is not None:
+            with contextlib.suppress(TimeoutError, asyncio.CancelledError, Exception):
+                async with asyncio.timeout(CLOSE_TIMEOUT_S):
+                    await asyncio.shield(self.sender)
+        await self.close(codec.CloseCode.NORMAL)
+
+    # ── ending ──
+
+    def _on_dead(self, member: Member) -> None:
+        """The pump found the socket dead or stalled: remove the member, stop reading from it."""
+        self.dead = True
+        self.cluster.leave(member, reason="dead")
+        if self.runner is not None and not self.runner.done():
+            self.runner.cancel()
+
+    async def stop_sender(self) -> None:
+        if self.sender is not None and not self.sender.done():
+            self.sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self.sender
+
+    async def close(self, code: int, reason: str = "") -> None:
+        with contextlib.suppress(Exception):
+            async with asyncio.timeout(CLOSE_TIMEOUT_S):
+                await self.ws.close(code=int(code), reason=reason)
+
+    async def fail(self, error: WireError) -> None:
+        if self.member is not None:
+            self.cluster.leave(self.member, reason=error.code.name.lower())
+        await self.stop_sender()
+        with contextlib.suppress(Exception):
+            async with asyncio.timeout(CLOSE_TIMEOUT_S):
+                await self.ws.send_bytes(codec.encode_message(error.to_message()))
+        await self.close(error.close_code, reason=error.code.name.lower())
+
+    async def cleanup(self) -> None:
+        if self.member is not None:
+            self.cluster.leave(self.member, reason="dead" if self.dead else "disconnected")
+        await self.stop_sender()
+
+
+def build_rooms_router(settings=None, *, model_provider: ModelProvider | None = None,
+                       options: RoomOptions | None = None) -> APIRouter:
+    """The classroom router with its lifespan. ``settings``: the api ``Settings`` (redis_url, limits); if
+    None, ``app.state.settings`` is used when the app starts. ``options``: default from the environment."""
+    options = options or RoomOptions()
+    provider = model_provider or registry_models
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app) -> AsyncIterator[None]:
+        app_settings = settings or app.state.settings
+        hub = Hub(media_queue=options.media_queue, control_queue=options.control_queue,
+                  max_participants=options.max_participants)
+        backend = backend_from_url(app_settings.redis_url, prefix=options.redis_prefix)
+        cluster = Cluster(hub, backend, heartbeat_s=options.heartbeat_s, node_ttl_s=options.node_ttl_s)
+        await cluster.start(wait_s=0 if backend.local_only else options.connect_wait_s)
+        app.state.rooms = cluster
+        log.info("classroom ready", extra={"fields": {"backend": cluster.stats()["backend"], "up": cluster.up,
+                                                      "node": cluster.node}})
+        try:
+            yield
+        finally:
+            await cluster.stop()
+
+    router = APIRouter(lifespan=lifespan)
+
+    @router.websocket("/ws/classroom/{room}")
+    async def classroom(websocket: WebSocket, room: str) -> None:
+        """A classroom participant. Protocol: proto/README.md (Hello, Join, AudioChunk, Mute, Leave)."""
+        app = websocket.app
+        app_settings = settings or app.state.settings
+        await websocket.accept()
+        conn = ClassroomConnection(websocket, room, app.state.rooms, options, app_settings, provider)
+        sessions = getattr(app.state, "sessions", None)
+        if sessions is not None and not sessions.try_acquire():
+            await conn.fail(WireError(ErrorCode.TOO_MANY_SESSIONS, f"the server is at its limit of "
+                                                                   f"{sessions.limit} concurrent sessions"))
+            return
+        started = time.monotonic()
+        outcome: dict[str, Any] = {"result": "ok"}
+        try:
+            if not codec._ROOM_RE.fullmatch(room):
+                raise WireError(ErrorCode.BAD_MESSAGE,
+                                f"room {room[:80]!r} in the URL must be 1-64 characters of A-Z a-z 0-9 _ -")
+            conn.runner = asyncio.create_task(conn.run(), name="mouthpiece-room-recv")
+            try:
+                await conn.runner
+            except asyncio.CancelledError:
+                if not conn.dead:
+                    raise
+                outcome = {"result": "removed", "why": "socket dead or stalled"}
+        except WireError as exc:
+            outcome = {"result": "error", "code": exc.code.name, "message": exc.message}
+            await conn.fail(exc)
+        except _Disconnected:
+            outcome = {"result": "disconnected"}
+        except Exception as exc:  # noqa: BLE001 - a bug: tell the client, keep the room up
+            log.exception("classroom session failed")
+            outcome = {"result": "internal", "message": f"{type(exc).__name__}: {exc}"}
+            await conn.fail(WireError(ErrorCode.INTERNAL, f"internal error: {type(exc).__name__}: {exc}"[:500]))
+        finally:
+            if conn.runner is not None and not conn.runner.done():
+                conn.runner.cancel()
+            await conn.cleanup()
+            if sessions is not None:
+                sessions.release()
+            stats = conn.member.queue.stats() if conn.member is not None else {}
+            log.info("classroom session ended", extra={"fields": {
+                **outcome, "room": room, "id": conn.member.id if conn.member else None, "model": conn.model_id,
+                "frames_out": conn.frames_out, "bytes_in": conn.bytes_in,
+                "seconds": round(time.monotonic() - started, 3), **stats}})
+
+    @router.get("/api/rooms", tags=["rooms"])
+    async def list_rooms(request: Request) -> dict:
+        """This instance's rooms (local members with their queue counters; remote participants as known)
+        and the state of the fan-out backend."""
+        cluster: Cluster = request.app.state.rooms
+        return {"cluster": cluster.stats(), **cluster.hub.stats()}
+
+    @router.get("/api/rooms/{room}", tags=["rooms"])
+    async def get_room(room: str, request: Request) -> dict:
+        cluster: Cluster = request.app.state.rooms
+        stats = cluster.hub.stats(room)
+        return {"room": room, "cluster": cluster.stats(),
+                "participants": stats["rooms"].get(room, {"participants": []})["participants"]}
+
+    return router

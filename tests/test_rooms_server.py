@@ -1,0 +1,274 @@
+"""/ws/classroom/{room} against real servers: one in-process uvicorn (memory backend) for the protocol and a
+slow receiver, and two server processes joined through Redis (the machine's on 6379, and one of our own that
+we stop and restart)."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+
+import numpy as np
+import pytest
+
+from mouthpiece.wire import codec
+from mouthpiece.wire import stream_pb2 as pb
+from test_api_support import LiveServer, cached_bundle, make_settings, speech_samples
+from test_rooms_backend import OwnRedis, redis_answers
+from test_rooms_support import Participant, ServerProcess, SilentClient, eventually
+
+JOINED, LEFT, UPDATED = pb.Presence.EVENT_JOINED, pb.Presence.EVENT_LEFT, pb.Presence.EVENT_UPDATED
+
+
+def run(coro, timeout: float = 60.0):
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    return cached_bundle("room-model")
+
+
+@pytest.fixture(scope="module")
+def pcm(shared_data) -> np.ndarray:
+    """arctic_a0007 (real speech) as int16 at 16 kHz."""
+    from mouthpiece.features import load_audio, resample
+
+    y, sr = load_audio(shared_data / "speech" / "english" / "arctic_a0007.wav")
+    if sr != 16000:
+        y = resample(y, sr, 16000)
+    return np.clip(np.rint(np.asarray(y) * 32767), -32768, 32767).astype(np.int16)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, bundle):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MOUTHPIECE_ROOM_MAX_PARTICIPANTS", "4")
+    mp.setenv("MOUTHPIECE_ROOM_STALL_TIMEOUT_S", "60")
+    settings = make_settings(tmp_path_factory.mktemp("rooms-data"), default_model_dir=bundle, dev_mode=True,
+                             api_token="")
+    srv = LiveServer(settings).start()
+    mp.undo()
+    yield srv
+    srv.stop()
+
+
+def test_room_relays_voice_and_face_presence_mute_and_a_slow_receiver_never_stalls(server, pcm):
+    async def main():
+        import httpx
+
+        teacher = await Participant(server.ws, "class-1", "Teacher", role=pb.ROLE_TEACHER).connect()
+        assert teacher.ready.model_id == "room-model" and teacher.state.participants == []
+        fast = await Participant(server.ws, "class-1", "Fast").connect()
+        assert [(p.id, p.display_name, p.role) for p in fast.state.participants] == \
+            [(teacher.id, "Teacher", pb.ROLE_TEACHER)]
+        assert list(fast.state.participants[0].faps.fap_ids) == [51, 52, 59, 60]
+        slow = SilentClient(server.port, "class-1", "Slow")
+        await eventually(lambda: len(teacher.presence(JOINED)) == 2, what="teacher told of two joins")
+        long_pcm = np.concatenate([pcm] * 3)
+        n_chunks = await teacher.stream(long_pcm, speed=4.0)
+        await eventually(lambda: len(fast.audio_from(teacher.id)) == n_chunks, what="all audio at the fast one")
+        chunks = fast.audio_from(teacher.id)
+        assert b"".join(c.samples for c in chunks) == long_pcm.tobytes()  # relayed unchanged, in order
+        assert [c.sequence for c in chunks] == list(range(n_chunks))
+        await eventually(lambda: len(fast.fap_values(teacher.id)) > 200, what="FAP frames at the fast one")
+        faps = fast.fap_values(teacher.id)
+        assert np.all(np.isfinite(faps)) and faps[:, 0].std() > 1.0  # the face moves
+        own = teacher.of("faps")
+        assert own and own[0].faps.keyframe  # the speaker sees their own face too
+        assert any(p.participant.id == teacher.id and p.participant.speaking for p in fast.presence(UPDATED))
+        # A receiver that never reads does not stall the room: once the kernel buffers towards it are full,
+        # it only loses its own oldest media messages, while the fast one gets everything.
+        big = np.concatenate([pcm] * 4)
+
+        def stats():
+            room = httpx.get(f"{server.http}/api/rooms/class-1").json()
+            return {p["name"]: p for p in room["participants"]}
+        for _ in range(20):
+            if stats()["Slow"]["dropped"] > 0:
+                break
+            n_chunks += await teacher.stream(big, chunk=4096, speed=40.0)
+        await eventually(lambda: len(fast.audio_from(teacher.id)) == n_chunks, what="all audio at the fast one")
+        by_name = stats()
+        assert by_name["Slow"]["dropped"] > 0, by_name["Slow"]
+        assert by_name["Fast"]["dropped"] == 0 and by_name["Fast"]["sent"] >= 2 * n_chunks
+        # Mute: nothing relayed while muted, the others told.
+        await teacher.send(pb.ClientMessage(mute=pb.Mute(muted=True)))
+        await eventually(lambda: any(p.participant.muted for p in fast.presence(UPDATED)), what="mute seen")
+        before = len(fast.audio_from(teacher.id))
+        await teacher.stream(pcm[:3200], speed=10.0)
+        await asyncio.sleep(0.2)
+        assert len(fast.audio_from(teacher.id)) == before
+        await teacher.send(pb.ClientMessage(mute=pb.Mute(muted=False)))
+        await teacher.stream(pcm[:3200], speed=10.0)
+        await eventually(lambda: len(fast.audio_from(teacher.id)) == before + 10, what="audio after unmute")
+        # A late joiner decodes the speaker's face at once (keyframe forced on join).
+        late = await Participant(server.ws, "class-1", "Late").connect()
+        await teacher.stream(pcm[:6400], speed=4.0)
+        await eventually(lambda: len(late.fap_values(teacher.id)) > 0, what="late joiner decoding FAPs")
+        assert late.decoders[teacher.id].skipped == 0
+        # Leave: others told; the slow one's socket is closed by the client → removed, others told.
+        await fast.leave()
+        assert fast.closed[0] == 1000
+        await eventually(lambda: any(p.participant.id == fast.id for p in teacher.presence(LEFT)), what="LEFT")
+        slow_id = by_name["Slow"]["id"]
+        slow.close()
+        await eventually(lambda: any(p.participant.id == slow_id for p in teacher.presence(LEFT)), timeout=15,
+                         what="dead slow socket removed")
+        await teacher.close()
+        await late.close()
+        await eventually(lambda: "class-1" not in httpx.get(f"{server.http}/api/rooms").json()["rooms"],
+                         what="room gone")
+    run(main(), timeout=90)
+
+
+@pytest.mark.parametrize("case", ["room_mismatch", "audio_before_join", "no_hello", "bad_url_room",
+                                  "second_join", "room_full"])
+def test_classroom_protocol_errors(server, case):
+    async def main():
+        import websockets
+
+        expected = {"room_mismatch": (4001, "differs from the room in the URL"),
+                    "audio_before_join": (4002, "must send Join"),
+                    "no_hello": (4002, "must be Hello"),
+                    "bad_url_room": (4001, "in the URL must be"),
+                    "second_join": (4002, "not accepted after Join"),
+                    "room_full": (4014, "is full")}[case]
+        room = "bad room!" if case == "bad_url_room" else f"err-{case}"
+        others = []
+        if case == "room_full":
+            others = [await Participant(server.ws, room, f"p{i}").connect() for i in range(4)]
+        async with websockets.connect(f"{server.ws}/ws/classroom/{room.replace(' ', '%20')}") as ws:
+            join = codec.encode_message(pb.ClientMessage(join=pb.Join(room=room, display_name="x",
+                                                                      role=pb.ROLE_STUDENT)))
+            if case == "no_hello":
+                await ws.send(join)
+            else:
+                await ws.send(codec.encode_message(codec.hello(sample_rate=0)))
+                if case != "bad_url_room":
+                    assert codec.decode_server_message(await ws.recv()).WhichOneof("message") == "ready"
+                if case == "room_mismatch":
+                    await ws.send(codec.encode_message(pb.ClientMessage(join=pb.Join(
+                        room="elsewhere", display_name="x", role=pb.ROLE_STUDENT))))
+                elif case == "audio_before_join":
+                    await ws.send(codec.encode_message(codec.audio_chunk(0, np.zeros(320, np.int16))))
+                elif case in ("second_join", "room_full"):
+                    await ws.send(join)
+                    if case == "second_join":
+                        assert codec.decode_server_message(await ws.recv()).WhichOneof("message") == "room_state"
+                        await ws.send(join)
+            messages = []
+            try:
+                async for data in ws:
+                    messages.append(codec.decode_server_message(data))
+            except websockets.ConnectionClosed:
+                pass
+            errors = [m.error for m in messages if m.WhichOneof("message") == "error"]
+            assert ws.close_code == expected[0], (ws.close_code, errors)
+            assert errors and expected[1] in errors[0].message, errors
+        for p in others:
+            await p.close()
+    run(main())
+
+
+# ── two real server processes through Redis ──
+
+def _start_pair(tmp_path, bundle, redis_url: str, prefix: str) -> tuple[ServerProcess, ServerProcess]:
+    env = {"MOUTHPIECE_REDIS_URL": redis_url, "MOUTHPIECE_ROOM_REDIS_PREFIX": prefix,
+           "MOUTHPIECE_ROOM_HEARTBEAT_S": "0.5", "MOUTHPIECE_ROOM_NODE_TTL_S": "3"}
+    a = ServerProcess(data_dir=tmp_path / "a", default_model=bundle, env=env).start()
+    b = ServerProcess(data_dir=tmp_path / "b", default_model=bundle, env=env).start()
+    try:
+        a.wait_ready()
+        b.wait_ready()
+    except Exception:
+        a.stop()
+        b.stop()
+        raise
+    return a, b
+
+
+def _cleanup_redis(url: str, prefix: str) -> None:
+    async def main():
+        import redis.asyncio as aioredis
+
+        r = aioredis.Redis.from_url(url)
+        keys = [k async for k in r.scan_iter(f"{prefix}*")]
+        if keys:
+            await r.delete(*keys)
+        await r.aclose()
+    asyncio.run(main())
+
+
+@pytest.mark.skipif(not redis_answers(), reason="no Redis answers at 127.0.0.1:6379 (.ci/run starts one)")
+def test_two_server_processes_through_redis_speaker_on_a_listener_on_b(tmp_path, bundle, pcm):
+    import uuid
+
+    prefix = f"mptest:{uuid.uuid4().hex[:8]}:"
+    url = "redis://127.0.0.1:6379/0"
+    a, b = _start_pair(tmp_path, bundle, url, prefix)
+
+    async def main():
+        speaker = await Participant(a.ws, "xnode", "Speaker", role=pb.ROLE_TEACHER).connect()
+        listener = await Participant(b.ws, "xnode", "Listener").connect()
+        assert [p.display_name for p in listener.state.participants] == ["Speaker"]
+        assert listener.id != speaker.id
+        await eventually(lambda: speaker.presence(JOINED), what="speaker on A told that B's listener joined")
+        n = await speaker.stream(pcm, speed=2.0)
+        await eventually(lambda: len(listener.audio_from(speaker.id)) == n, what="all audio on B")
+        assert b"".join(c.samples for c in listener.audio_from(speaker.id)) == pcm.tobytes()
+        await eventually(lambda: len(listener.fap_values(speaker.id)) > 100, what="FAPs on B")
+        faps = listener.fap_values(speaker.id)
+        assert faps[:, 0].std() > 1.0 and np.ptp(faps[:, 1]) > 5.0  # A's face moves on B
+        assert listener.decoders[speaker.id].skipped == 0
+        assert a.rooms()["cluster"]["up"] and b.rooms()["cluster"]["received"] > 0
+        await speaker.leave()
+        await eventually(lambda: listener.presence(LEFT), what="B told that A's speaker left")
+        await listener.close()
+    try:
+        run(main(), timeout=60)
+    finally:
+        a.stop()
+        b.stop()
+        _cleanup_redis(url, prefix)
+
+
+@pytest.mark.slow
+def test_two_server_processes_survive_a_redis_outage(tmp_path, bundle, pcm):
+    import shutil
+
+    if shutil.which("redis-server") is None:
+        pytest.skip("redis-server is not installed (apt-get install redis-server; .ci/run does)")
+    redis = OwnRedis(tmp_path).start()
+    a, b = _start_pair(tmp_path, bundle, redis.url, "outage:")
+
+    async def main():
+        speaker = await Participant(a.ws, "r", "Speaker").connect()
+        local = await Participant(a.ws, "r", "LocalListener").connect()
+        far = await Participant(b.ws, "r", "FarListener").connect()
+        await speaker.stream(pcm[:8000], speed=4.0)
+        await eventually(lambda: len(far.audio_from(speaker.id)) == 25, what="cross-node before the outage")
+        await asyncio.to_thread(redis.stop)
+        await eventually(lambda: not a.rooms()["cluster"]["up"], what="A noticing the outage")
+        before_far = len(far.audio_from(speaker.id))
+        before_local = len(local.audio_from(speaker.id))
+        await speaker.stream(pcm[:8000], speed=4.0)
+        await eventually(lambda: len(local.audio_from(speaker.id)) == before_local + 25,
+                         what="the room on A keeps working during the outage")
+        assert len(far.audio_from(speaker.id)) == before_far
+        await asyncio.to_thread(redis.start)
+        await eventually(lambda: a.rooms()["cluster"]["up"] and b.rooms()["cluster"]["up"], timeout=15,
+                         what="both reconnected")
+        await asyncio.sleep(0.5)
+        n_far = len(far.audio_from(speaker.id))
+        frames_far = len(far.fap_values(speaker.id))
+        await speaker.stream(pcm[8000:24000], speed=4.0)
+        await eventually(lambda: len(far.audio_from(speaker.id)) == n_far + 50, what="cross-node resumed")
+        await eventually(lambda: len(far.fap_values(speaker.id)) > frames_far, what="FAPs on B after the outage")
+        for p in (speaker, local, far):
+            await p.close()
+    try:
+        run(main(), timeout=90)
+    finally:
+        a.stop()
+        b.stop()
+        redis.stop()
