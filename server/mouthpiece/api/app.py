@@ -18,6 +18,7 @@ from mouthpiece.api.routes.client import mount_client
 from mouthpiece.api.settings import Settings
 from mouthpiece.api.ws import SessionCounter
 from mouthpiece.api.ws import router as ws_router
+from mouthpiece.rooms.router import build_rooms_router
 
 log = logging.getLogger("mouthpiece.api")
 
@@ -99,6 +100,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(health.router)
     app.include_router(models.router)
     app.include_router(ws_router)
+    app.include_router(build_rooms_router(settings))  # /ws/classroom/{room}; its lifespan runs the room hub
     if settings.client_dist_dir is not None and mount_client(app, Path(settings.client_dist_dir)):
         log.debug("serving the browser client from %s", settings.client_dist_dir)
     if settings.access_log:
