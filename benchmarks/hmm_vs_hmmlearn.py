@@ -6,8 +6,9 @@ initialisation), ``--iterations`` EM iterations each, hmmlearn configured for pl
 likelihood (no priors) so that both compute the same thing.  hmmlearn is run with both of its
 implementations ("log" and "scaling"); speed-ups are against the faster one.
 
-Per-iteration time is the median over iterations (robust to other load on the machine); decode
-time is the best of ``--repeats`` runs.  Run:
+Per-iteration time is the median over iterations, decode time the best of ``--repeats`` runs;
+both as wall-clock and as CPU time of the process (all threads; less sensitive to other
+programs competing for the cores of a shared machine).  Run:
 
     .venv/bin/python benchmarks/hmm_vs_hmmlearn.py            # 50 x 1200 frames, 8 dims, N = 16, 32
     .venv/bin/python benchmarks/hmm_vs_hmmlearn.py --quick    # a smaller run
@@ -44,7 +45,7 @@ class _TimedGaussianHMM(GaussianHMM):
 
     def _do_mstep(self, stats):
         super()._do_mstep(stats)
-        self.stamps_.append(time.perf_counter())
+        self.stamps_.append(_now())
 
 
 def run_hmmlearn(X, lengths, start, implementation, n_iter):
@@ -56,28 +57,34 @@ def run_hmmlearn(X, lengths, start, implementation, n_iter):
     )
     h.startprob_, h.transmat_ = start["startprob"].copy(), start["transmat"].copy()
     h.means_, h.covars_ = start["means"].copy(), start["covars"].copy()
-    h.stamps_ = [time.perf_counter()]
+    h.stamps_ = [_now()]
     h.fit(X, lengths)
-    return h, np.diff(h.stamps_)
+    return h, np.diff(np.array(h.stamps_), axis=0)
 
 
 def run_ours(X, lengths, start, n_iter):
-    stamps = [time.perf_counter()]
+    stamps = []
     m = JointHMM.from_params(
         start["startprob"], start["transmat"], start["means"], start["covars"],
-        n_iter=n_iter, tol=-1.0, progress=lambda i, ll: stamps.append(time.perf_counter()),
+        n_iter=n_iter, tol=-1.0, progress=lambda i, ll: stamps.append(_now()),
     )
-    stamps[0] = time.perf_counter()
+    stamps.append(_now())
     m.fit(X, lengths)
-    return m, np.diff(stamps)
+    return m, np.diff(np.array(stamps), axis=0)
+
+
+def _now() -> tuple[float, float]:
+    """(wall-clock, CPU time of this process incl. all its threads)."""
+    return time.perf_counter(), time.process_time()
 
 
 def best_time(fn, repeats):
-    best, out = np.inf, None
+    """Best (wall, cpu) seconds over ``repeats`` runs and the last result."""
+    best, out = np.array([np.inf, np.inf]), None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = np.array(_now())
         out = fn()
-        best = min(best, time.perf_counter() - t)
+        best = np.minimum(best, np.array(_now()) - t)
     return best, out
 
 
@@ -104,8 +111,8 @@ def main() -> None:
     Xw, lw = make_data(3, args.dims, 2, 50, 99)
     JointHMM(3, n_iter=2, random_state=0).fit(Xw, lw).decode(Xw, lw)
 
-    header = (f"{'N':>3} {'impl':<16} {'EM s/iter':>10} {'decode s':>9} {'final logL':>16} "
-              f"{'|dlogL| vs ours':>16} {'max |d hist|':>13} {'paths equal':>11}")
+    header = (f"{'N':>3} {'impl':<16} {'EM s/iter':>10} {'(cpu)':>7} {'decode s':>9} {'(cpu)':>7} "
+              f"{'final logL':>16} {'|dlogL| vs ours':>16} {'max |d hist|':>13} {'paths equal':>11}")
     rows = []
     for n_states in args.states:
         X, lengths = make_data(n_states, args.dims, args.sequences, args.frames, args.seed + n_states)
@@ -114,15 +121,15 @@ def main() -> None:
                      means=init.state_means_, covars=init.state_covars_)
 
         ours, ours_it = run_ours(X, lengths, start, args.iterations)
-        ours_dec_t, (ours_vlp, ours_path) = best_time(lambda: ours.decode(X, lengths), args.repeats)
+        ours_dec, (ours_vlp, ours_path) = best_time(lambda: ours.decode(X, lengths), args.repeats)
         ours_ll = ours.score(X, lengths)
-        result = {"ours": (np.median(ours_it), ours_dec_t, ours_ll, 0.0, 0.0, True)}
+        result = {"ours": (np.median(ours_it, axis=0), ours_dec, ours_ll, 0.0, 0.0, True)}
         for impl in ("log", "scaling"):
             h, h_it = run_hmmlearn(X, lengths, start, impl, args.iterations)
-            dec_t, (vlp, path) = best_time(lambda: h.decode(X, lengths), args.repeats)
+            dec, (vlp, path) = best_time(lambda: h.decode(X, lengths), args.repeats)
             ll = h.score(X, lengths)
             hist = np.max(np.abs(np.array(h.monitor_.history) - np.array(ours.monitor_.history)))
-            result[f"hmmlearn-{impl}"] = (np.median(h_it), dec_t, ll, abs(ll - ours_ll), hist,
+            result[f"hmmlearn-{impl}"] = (np.median(h_it, axis=0), dec, ll, abs(ll - ours_ll), hist,
                                           bool(np.array_equal(path, ours_path)))
         rows.append((n_states, result))
 
@@ -130,12 +137,13 @@ def main() -> None:
     print("-" * len(header))
     for n_states, result in rows:
         for name, (it, dec, ll, dll, dh, same) in result.items():
-            print(f"{n_states:>3} {name:<16} {it:>10.4f} {dec:>9.4f} {ll:>16.4f} {dll:>16.3e} "
-                  f"{dh:>13.3e} {str(same):>11}")
-        em_best = min(result["hmmlearn-log"][0], result["hmmlearn-scaling"][0])
-        dec_best = min(result["hmmlearn-log"][1], result["hmmlearn-scaling"][1])
-        print(f"{n_states:>3} speed-up vs fastest hmmlearn: EM x{em_best / result['ours'][0]:.2f}, "
-              f"decode x{dec_best / result['ours'][1]:.2f}\n")
+            print(f"{n_states:>3} {name:<16} {it[0]:>10.4f} {it[1]:>7.3f} {dec[0]:>9.4f} {dec[1]:>7.3f} "
+                  f"{ll:>16.4f} {dll:>16.3e} {dh:>13.3e} {str(same):>11}")
+        ref = [result["hmmlearn-log"], result["hmmlearn-scaling"]]
+        em = [min(r[0][c] for r in ref) / result["ours"][0][c] for c in (0, 1)]
+        de = [min(r[1][c] for r in ref) / result["ours"][1][c] for c in (0, 1)]
+        print(f"{n_states:>3} speed-up vs fastest hmmlearn: EM x{em[0]:.2f} (cpu x{em[1]:.2f}), "
+              f"decode x{de[0]:.2f} (cpu x{de[1]:.2f})\n")
 
 
 if __name__ == "__main__":
