@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CLIENT_STAMP := client/node_modules/.installed
 
-.PHONY: setup client run test test-python test-client clean
+.PHONY: setup client run test test-python test-client default-model clean
 
 $(STAMP): server/requirements.lock server/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,16 @@ test-python: setup
 
 test-client: $(CLIENT_STAMP)
 	cd client && npm test
+
+## default-model: rebuild the corpus from ../shared/data, retrain models/default, rewrite its model card
+SHARED_AV := ../shared/data/av
+default-model: setup capture-env
+	$(BIN)/mouthpiece corpus build $(SHARED_AV)/grid $(SHARED_AV)/styletalk $(SHARED_AV)/voxceleb2 $(SHARED_AV)/lrs2 \
+		-o data/corpus --neutral most-closed --sync auto --landmark-cache data/landmarks
+	rm -rf models/default
+	$(BIN)/mouthpiece train --corpus data/corpus --states 16 --preset paper --method posterior --lag 3 --sigma 2 \
+		--name default -o models/default
+	$(BIN)/python models/make_card.py --corpus data/corpus
 
 clean:
 	rm -rf $(VENV) $(CAPTURE_VENV) client/node_modules client/dist

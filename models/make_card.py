@@ -1,0 +1,105 @@
+"""Write models/MODEL_CARD.md: what the default model is, what it was trained on, how well it does.
+
+    .venv/bin/python models/make_card.py [--corpus data/corpus]
+
+The figures are speaker-independent, which is how the default model is used: the speakers with
+the most data are held out two folds at a time, the model (same configuration as the default)
+is trained on everyone else, and scored on the held-out speakers, next to the baselines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from mouthpiece.bundle import load_bundle
+from mouthpiece.eval.baselines import BASELINES
+from mouthpiece.eval.metrics import pooled
+from mouthpiece.synth import SynthesisOptions, smooth, synthesize_visual
+from mouthpiece.training import TrainOptions, fit_hmm, load_corpus_observations
+
+HERE = Path(__file__).resolve().parent
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--corpus", default=str(HERE.parent / "data" / "corpus"))
+    parser.add_argument("--model", default=str(HERE / "default"))
+    args = parser.parse_args()
+    bundle = load_bundle(Path(args.model))
+    manifest = bundle.manifest
+    config = bundle.feature_config
+    options = manifest["training"]["options"]
+    decoder, smoothing = manifest["decoder"], manifest["smoothing"]
+    synth = SynthesisOptions(decoder["method"], float(smoothing["sigma_frames"]))
+    obs = load_corpus_observations(args.corpus, config, bundle.fap_ids)
+    minutes: dict[str, float] = {}
+    for o in obs:
+        s = str(o.meta.get("speaker"))
+        minutes[s] = minutes.get(s, 0.0) + len(o) / config.frame_rate / 60
+    held = sorted(minutes, key=lambda s: -minutes[s])[:6]
+    folds = [set(held[0::2]), set(held[1::2])]
+    truth, preds = [], {"hmm": [], **{b: [] for b in BASELINES}}
+    for fold in folds:
+        train = [o for o in obs if o.meta.get("speaker") not in fold]
+        test = [o for o in obs if o.meta.get("speaker") in fold]
+        hmm = fit_hmm(train, TrainOptions(**{**options, "n_iter": min(int(options["n_iter"]), 60)}))
+        avmap = hmm.split(config.n_features)
+        truth += [o.visual for o in test]
+        preds["hmm"] += [synthesize_visual(avmap, o.audio, synth) for o in test]
+        audio, visual = np.vstack([o.audio for o in train]), np.vstack([o.visual for o in train])
+        for name, cls in BASELINES.items():
+            model = cls().fit(audio, visual)
+            preds[name] += [smooth(model.predict(o.audio), synth.sigma_frames) for o in test]
+    results = {name: pooled(truth, p, bundle.fap_ids) for name, p in preds.items()}
+    training = manifest["training"]
+    rows = "\n".join(
+        f"| {name} | {r['paper_mse']:.3f} | {r['nmse']:.3f} | {r['r']:.3f} | {r['per_fap']['52']['r']:.3f} |"
+        for name, r in results.items()
+    )
+    speakers = ", ".join(f"{s} ({m:.2f} min)" for s, m in sorted(minutes.items(), key=lambda kv: -kv[1])[:8])
+    text = f"""# Model card: `default`
+
+**What it is.** A speaker-independent joint audio-visual HMM (Wang et al. 2006): {options['n_states']} states,
+{options['covariance_type']} covariances, {options['n_mix']} Gaussian per state; audio = {', '.join(config.feature_names())}
+at {config.frame_rate:g} frames/s ({config.sr} Hz audio); visual = FAPs {', '.join(map(str, bundle.fap_ids))} in MNS units.
+Streaming defaults: {decoder['method']} decoding with a look-ahead of {decoder['lag_frames']} frames, Gaussian smoothing
+sigma {smoothing['sigma_frames']} frames.
+
+**Trained on.** {training['utterances']} utterances, {training['minutes']} minutes, {len(training['speakers'])} speakers of
+the real talking-face samples in `../shared/data/av` (GRID, styletalk, VoxCeleb2, LRS2), lips tracked with
+MediaPipe face mesh, frontalised, speaker-level neutral (most-closed frame), A/V sync corrected
+(`docs/capture.md`). English only. Largest speakers: {speakers}.
+
+**How well it does on a new voice** (speaker-independent: the 6 speakers with the most data held out in 2 folds,
+trained on all others; `python models/make_card.py`). Paper MSE (section 6, FAPs as fractions of MNS0, %), NMSE
+(MSE / variance of the truth; 1 = no better than the truth's own mean) and Pearson r over FAPs
+{', '.join(map(str, bundle.fap_ids))}; baselines smoothed with the same Gaussian:
+
+| system | paper MSE | NMSE | r | r (FAP 52) |
+|---|---|---|---|---|
+{rows}
+
+**Read this honestly.** On five minutes of low-resolution web video from 40 speakers, a voice predicts the
+lips only weakly (r well below the 0.8 of a well-recorded single speaker); NMSE above 1 means the
+predicted amplitude is wrong for a speaker the model never saw (different mouths open differently). The
+model moves the mouth with the speech, which is what the product needs from a default; for good lips,
+train on your own recordings (`mouthpiece corpus build` + `mouthpiece train`; see `docs/results.md` for
+speaker-dependent figures and how they grow with data).
+
+**Limits.** English speech only (no singing, no Mandarin video in the data); frontal faces; 4 lip FAPs (no jaw or
+inner lip in this model); data licences: GRID CC BY 4.0, styletalk MIT, VoxCeleb2 CC BY 4.0, LRS2 BBC
+research-only — do not ship this model commercially without retraining on data you may use.
+
+Regenerate: `make default-model` (corpus build, training and this card).
+"""
+    (HERE / "MODEL_CARD.md").write_text(text)
+    (HERE / "default_evaluation.json").write_text(json.dumps({k: {m: v[m] for m in ("paper_mse", "nmse", "r")} for k, v in results.items()}, indent=2))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
