@@ -6,7 +6,7 @@ import { loadCanonicalFace } from './canonical';
 import { FapDeformer, type BoundFaps } from './deform';
 import { eyeSocket, eyeballArrays } from './eyes';
 import { boundaryLoop, buildHeadShell, defaultShellOptions } from './headShell';
-import { LEFT_EYE_CONTOUR, RIGHT_EYE_CONTOUR, landmarkOf } from './landmarks';
+import { LEFT_EYE_CONTOUR, LOWER_OUTER_LIP, RIGHT_EYE_CONTOUR, UPPER_OUTER_LIP, landmarkOf } from './landmarks';
 import type { FaceMesh } from './mesh';
 import { computeNormals } from './normals';
 import { drawSkinTexture } from './skinTexture';
@@ -165,6 +165,26 @@ export class FaceRenderer {
     (this.geometry.attributes.normal as THREE.BufferAttribute).needsUpdate = true;
     const dy = this.faceView[3 * this.innerLowerLip + 1] - this.mesh.positions[3 * this.innerLowerLip + 1];
     this.lowerTeeth.position.y = this.lowerTeethRest.y + 0.85 * dy;
+  }
+
+  /**
+   * The mouth region in drawing-buffer pixels (x right, y down): the projected neutral outer-lip contour, widened
+   * by 15 % of the mouth width on each side and extended down by 60 % of it for the opening jaw.
+   */
+  mouthBox(): { x: number; y: number; width: number; height: number } {
+    const p = this.mesh.positions, v = new THREE.Vector3();
+    const w = this.canvas.width, h = this.canvas.height;
+    let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
+    for (const i of [...UPPER_OUTER_LIP, ...LOWER_OUTER_LIP]) {
+      v.set(p[3 * i], p[3 * i + 1], p[3 * i + 2]).project(this.camera);
+      const x = ((v.x + 1) / 2) * w, y = ((1 - v.y) / 2) * h;
+      x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+    }
+    const mw = x1 - x0;
+    x0 -= 0.15 * mw; x1 += 0.15 * mw; y0 -= 0.15 * mw; y1 += 0.6 * mw;
+    const cx = (a: number, hi: number) => Math.max(0, Math.min(hi, Math.round(a)));
+    const X0 = cx(x0, w), X1 = cx(x1, w), Y0 = cx(y0, h), Y1 = cx(y1, h);
+    return { x: X0, y: Y0, width: X1 - X0, height: Y1 - Y0 };
   }
 
   resize(): void {

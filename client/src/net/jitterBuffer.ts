@@ -55,6 +55,9 @@ export class JitterBuffer {
 
   get size(): number { return this.count; }
 
+  /** Audio time of the last frame shown (interpolated or held), -Infinity before the first. */
+  get shownTime(): number { return this.lastTime; }
+
   /** Timestamp of the newest buffered frame (or -Infinity). */
   get newestTime(): number {
     return this.count ? this.times[(this.head + this.count - 1) % this.capacity] : -Infinity;

@@ -1,12 +1,12 @@
 // One live synthesis stream over WebSocket /ws/synthesize: Hello -> Ready, audio chunks out (resampled to the
 // model's rate, PCM16), FAP frames in -> decoded -> jitter buffer keyed by audio time. Survives reconnects: each
 // connection is a new server stream, mapped onto the client's continuous audio timeline by its start sample.
-import { floatToPcm16 } from '../audio/pcm';
-import { Resampler } from '../audio/resampler';
+import { AudioUplink } from './audioUplink';
 import {
-  audioMessage, decodeServerMessage, encodeClientMessage, endMessage, FapDecoder, helloMessage, WireError,
+  decodeServerMessage, encodeClientMessage, endMessage, FapDecoder, helloMessage, WireError,
   type FapStream,
 } from './codec';
+import { DelayEstimator } from './delayEstimator';
 import { JitterBuffer } from './jitterBuffer';
 import { ReconnectingSocket, type SocketLike, type SocketState, type Timers } from './reconnectingSocket';
 
@@ -18,6 +18,8 @@ export interface SynthClientOptions {
   fapRate?: number;
   /** Extra playout delay beyond the server's algorithmic latency (network jitter), seconds. */
   jitterMargin?: number;
+  /** Follow the observed frame arrival (DelayEstimator) instead of a fixed latency + margin. */
+  adaptiveDelay?: boolean;
   factory?: (url: string) => SocketLike;
   timers?: Timers;
   onState?: (state: SocketState | 'ready' | 'ended') => void;
@@ -32,24 +34,22 @@ export class SynthClient {
   /** Seconds the audio playout must lag the capture so that FAP frames are there in time. */
   playoutDelay = 0.2;
   bytesIn = 0;
-  bytesOut = 0;
+  private helloBytes = 0;
+  get bytesOut(): number { return this.helloBytes + this.uplink.bytesOut; }
   framesReceived = 0;
   /** Headroom (s) of the latest frame at arrival: its audio time minus the playout time then (negative = late). */
   lastHeadroom = NaN;
   playoutTimeAt: () => number = () => 0;
+  /** Adaptive playout delay (when opts.adaptiveDelay): follows late frames up, relaxes slowly. */
+  delay: DelayEstimator | null = null;
   private decoder: FapDecoder | null = null;
-  private resampler: Resampler | null = null;
-  private resampled = new Float32Array(0);
-  private pcm = new Uint8Array(0);
-  private sequence = 0;
+  private readonly uplink: AudioUplink;
   private ready = false;
-  private sentSamples = 0; // at the model rate, over the whole client timeline
   private streamStart = 0; // client timeline sample at which the current server stream began
   private modelRate = 16000;
-  private pending: Float32Array[] = []; // audio before Ready (bounded)
-  private pendingSamples = 0;
 
   constructor(private readonly opts: SynthClientOptions) {
+    this.uplink = new AudioUplink(opts.inputRate, (d) => this.socket.send(d));
     this.socket = new ReconnectingSocket({
       url: opts.url,
       factory: opts.factory ?? ((u) => new WebSocket(u) as unknown as SocketLike),
@@ -59,6 +59,7 @@ export class SynthClient {
       onState: (s) => opts.onState?.(s),
       onClose: (code, reason, retry) => {
         this.ready = false;
+        this.uplink.disconnect();
         if (code >= 4000) opts.onError?.(`server closed the stream (${code}${reason ? `: ${reason}` : ''})${retry ? '; reconnecting' : ''}`, code);
       },
     });
@@ -80,30 +81,16 @@ export class SynthClient {
 
   /** Microphone/file audio at inputRate; resampled and sent when connected (dropped while disconnected). */
   pushAudio(samples: Float32Array): void {
-    if (!this.ready || !this.resampler) {
-      if (this.pendingSamples + samples.length <= 5 * this.opts.inputRate) { this.pending.push(samples.slice()); this.pendingSamples += samples.length; }
-      return;
-    }
-    const max = this.resampler.maxChunk;
-    for (let i = 0; i < samples.length; i += max) this.sendResampled(samples.subarray(i, Math.min(samples.length, i + max)));
-  }
-
-  private sendResampled(chunk: Float32Array): void {
-    const r = this.resampler!;
-    const n = r.process(chunk, this.resampled);
-    if (n === 0) return;
-    const bytes = floatToPcm16(this.resampled, this.pcm, n);
-    const data = encodeClientMessage(audioMessage(this.sequence++, this.pcm.subarray(0, bytes)));
-    if (this.socket.send(data)) { this.bytesOut += data.length; this.sentSamples += n; }
+    this.uplink.push(samples);
   }
 
   private onOpen(): void {
     this.ready = false;
-    this.sequence = 0;
-    this.streamStart = this.sentSamples;
+    this.uplink.reset();
+    this.streamStart = this.uplink.sentSamples;
     const data = encodeClientMessage(helloMessage({ modelId: this.opts.modelId, sampleRate: 0, fapRate: this.opts.fapRate ?? 25 }));
     this.socket.send(data);
-    this.bytesOut += data.length;
+    this.helloBytes += data.length;
   }
 
   private onMessage(raw: unknown): void {
@@ -128,19 +115,15 @@ export class SynthClient {
     this.fapIds = [...faps.fapIds];
     if (!this.jitter || this.jitter.nFaps !== this.fapIds.length) this.jitter = new JitterBuffer({ nFaps: this.fapIds.length, capacity: 512 });
     else this.jitter.reset();
-    const chunk = Math.min(4096, Math.floor((maxChunk * this.opts.inputRate) / rate) - 16);
-    if (!this.resampler || this.resampler.outRate !== rate) {
-      this.resampler = new Resampler(this.opts.inputRate, rate, { maxChunk: chunk });
-      this.resampled = new Float32Array(this.resampler.maxOutput(chunk));
-      this.pcm = new Uint8Array(2 * this.resampled.length);
-    }
     this.playoutDelay = latencySamples / rate + (this.opts.jitterMargin ?? 0.08);
+    if (this.opts.adaptiveDelay) {
+      this.delay = new DelayEstimator({ floor: latencySamples / rate, margin: this.opts.jitterMargin ?? 0.04 });
+      this.playoutDelay = this.delay.delay;
+    }
     this.ready = true;
     this.opts.onReady?.({ modelId, modelName, fapIds: this.fapIds, playoutDelay: this.playoutDelay, sampleRate: rate });
     this.opts.onState?.('ready');
-    const pending = this.pending;
-    this.pending = []; this.pendingSamples = 0;
-    for (const p of pending) this.pushAudio(p);
+    this.uplink.configure(rate, maxChunk);
   }
 
   private onFaps(frames: Parameters<FapDecoder['push']>[0]): void {
@@ -153,6 +136,10 @@ export class SynthClient {
       const t = this.frameTime(this.decoder.frameSample(got.firstFrame + i), this.modelRate);
       this.jitter.push(t, got.values, i * n);
       this.lastHeadroom = t - this.playoutTimeAt();
+    }
+    if (this.delay && count) {
+      const now = (typeof performance !== 'undefined' ? performance.now() : Date.now()) / 1000;
+      this.playoutDelay = this.delay.observe(this.playoutDelay - this.lastHeadroom, now);
     }
     this.framesReceived += count;
   }

@@ -2,24 +2,27 @@
 //   ?demo=1            animate from a demo FAP trajectory (no server needed)
 //   ?faps=51:60,52:-300 hold a fixed pose (screenshots)
 //   ?server=ws://host:port  WebSocket origin (default: this page's host)
+//   ?model=ID          model to use (default: the server's default model)
 import { FaceRenderer } from '../face/renderer';
+import { FaceDriver } from '../face/driver';
 import { PAPER_FAPS } from '../face/faps';
 import { SynthClient } from '../net/synthClient';
 import { CaptureClock, ContextPlayoutClock, type PlayoutClock } from '../audio/playoutClock';
-import workletUrl from '../audio/capture-worklet.ts?worker&url';
+import { LevelTrack } from '../audio/levelTrack';
+import { startMicCapture } from '../audio/micCapture';
+import { wsOrigin } from './common';
 
 const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
 const canvas = $<HTMLCanvasElement>('face');
 const params = new URLSearchParams(location.search);
 const face = new FaceRenderer(canvas, { maxPixelRatio: 2, yaw: Number(params.get('yaw') ?? 0) });
+const driver = new FaceDriver(face, PAPER_FAPS);
 const ui = { conn: $('st-conn'), model: $('st-model'), offset: $('st-offset'), bitrate: $('st-bitrate'), frames: $('st-frames'), error: $('st-error') };
 const micButton = $<HTMLButtonElement>('mic'), wavInput = $<HTMLInputElement>('wav'), stopButton = $<HTMLButtonElement>('stop');
 addEventListener('resize', () => face.resize());
 
 const fixed = params.get('faps');
 const demo = params.get('demo') === '1';
-let values = new Float32Array(PAPER_FAPS.length);
-face.bindFaps(PAPER_FAPS);
 if (fixed) {
   const pairs = fixed.split(',').map((s) => s.split(':').map(Number));
   face.bindFaps(pairs.map((p) => p[0]));
@@ -30,23 +33,19 @@ if (fixed) {
 let ctx: AudioContext | null = null;
 let client: SynthClient | null = null;
 let clock: PlayoutClock | null = null;
+let levels: LevelTrack | null = null;
+let streamEnd = Infinity; // a file's duration (s); the microphone has no end
+let mode: 'idle' | 'mic' | 'wav' = 'idle';
 let stopSource: (() => void) | null = null;
-let offsetSum = 0, offsetN = 0;
 
-function wsUrl(): string {
-  const server = params.get('server');
-  if (server) return `${server.replace(/\/$/, '')}/ws/synthesize`;
-  return `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws/synthesize`;
-}
-
-function newClient(inputRate: number): SynthClient {
+function newClient(inputRate: number, live: boolean): SynthClient {
   const c = new SynthClient({
-    url: wsUrl(), inputRate, modelId: params.get('model') ?? '',
+    url: `${wsOrigin(params)}/ws/synthesize`, inputRate, modelId: params.get('model') ?? '',
+    adaptiveDelay: live, // the microphone: as little delay as the frames allow; a file is played at a fixed delay
     onState: (s) => { ui.conn.textContent = s; },
     onReady: (info) => {
       ui.model.textContent = `${info.modelName || info.modelId} (${info.fapIds.join(', ')})`;
-      face.bindFaps(info.fapIds);
-      values = new Float32Array(info.fapIds.length);
+      driver.bind(info.fapIds);
       ui.error.textContent = '';
     },
     onError: (m) => { ui.error.textContent = m; },
@@ -57,52 +56,59 @@ function newClient(inputRate: number): SynthClient {
 
 async function startMic(): Promise<void> {
   stop();
-  ctx = new AudioContext();
-  const stream = await navigator.mediaDevices.getUserMedia({ audio: { echoCancellation: true, noiseSuppression: false, autoGainControl: true, channelCount: 1 } });
-  await ctx.audioWorklet.addModule(workletUrl);
-  const src = ctx.createMediaStreamSource(stream);
-  const node = new AudioWorkletNode(ctx, 'mouthpiece-capture', { numberOfInputs: 1, numberOfOutputs: 0, processorOptions: { blockSize: 1024, poolSize: 16 } });
-  const c = newClient(ctx.sampleRate);
+  const context = new AudioContext();
+  ctx = context;
+  const c = newClient(context.sampleRate, true);
   client = c;
-  let started = false;
-  node.port.onmessage = (ev: MessageEvent) => {
-    const d = ev.data as { type: string; block?: Float32Array; start?: number };
-    if (d.type !== 'block' || !d.block) return;
-    if (!started && ctx) { clock = new CaptureClock(ctx, ctx.currentTime - d.block.length / ctx.sampleRate, c.playoutDelay); started = true; }
-    if (clock instanceof CaptureClock) clock.delay = c.playoutDelay;
-    c.pushAudio(d.block);
-    node.port.postMessage({ type: 'recycle', block: d.block }, [d.block.buffer]);
-  };
-  src.connect(node);
+  const track = new LevelTrack(context.sampleRate);
+  levels = track;
+  const mic = await startMicCapture(context, {
+    onBlock: (block, at) => {
+      if (!clock) clock = new CaptureClock(context, at, c.playoutDelay);
+      else if (clock instanceof CaptureClock) clock.delay = c.playoutDelay;
+      track.push(block);
+      c.pushAudio(block);
+    },
+  });
   c.start();
-  stopSource = () => { node.port.postMessage({ type: 'stop' }); src.disconnect(); stream.getTracks().forEach((t) => t.stop()); };
+  mode = 'mic';
+  driver.probe.reset();
+  stopSource = () => mic.stop();
   stopButton.disabled = false;
 }
 
 async function startWav(file: File): Promise<void> {
   stop();
-  ctx = new AudioContext();
-  const audio = await ctx.decodeAudioData(await file.arrayBuffer());
+  const context = new AudioContext();
+  ctx = context;
+  const audio = await context.decodeAudioData(await file.arrayBuffer());
   const mono = audio.getChannelData(0);
-  const c = newClient(audio.sampleRate);
+  const track = new LevelTrack(audio.sampleRate, 0.01, Math.max(30, audio.duration + 1));
+  track.push(mono);
+  levels = track;
+  streamEnd = audio.duration;
+  const c = newClient(audio.sampleRate, false);
   client = c;
   c.start();
   // wait for Ready so the playout delay is known, then play the file delayed by it while streaming in real time
   await new Promise<void>((resolve) => {
     const t = setInterval(() => { if (c.jitter) { clearInterval(t); resolve(); } }, 20);
   });
-  const context = ctx;
   const startAt = context.currentTime + c.playoutDelay;
   const src = context.createBufferSource();
   src.buffer = audio;
   src.connect(context.destination);
   src.start(startAt);
   clock = new ContextPlayoutClock(context, startAt);
+  mode = 'wav';
+  driver.probe.reset();
+  // The file is sent in real time, SEND_AHEAD seconds ahead of its playback: its frames then arrive with that much
+  // more headroom than a live microphone's, so a busy page or network does not make the face late.
+  const SEND_AHEAD = 0.5;
   const chunk = Math.round(audio.sampleRate * 0.02);
   let sent = 0;
-  const sendStart = context.currentTime;
   const timer = setInterval(() => {
-    const due = Math.min(mono.length, Math.ceil((context.currentTime - sendStart + 0.02) * audio.sampleRate));
+    const due = Math.min(mono.length, Math.ceil((context.currentTime - startAt + c.playoutDelay + SEND_AHEAD) * audio.sampleRate));
     while (sent < due) { const n = Math.min(chunk, due - sent); c.pushAudio(mono.subarray(sent, sent + n)); sent += n; }
     if (sent >= mono.length) { clearInterval(timer); c.end(); }
   }, 10);
@@ -113,14 +119,15 @@ async function startWav(file: File): Promise<void> {
 function stop(): void {
   stopSource?.(); stopSource = null;
   client?.stop(); client = null;
-  void ctx?.close(); ctx = null; clock = null;
+  void ctx?.close(); ctx = null; clock = null; levels = null; streamEnd = Infinity;
+  mode = 'idle';
   stopButton.disabled = true;
-  values.fill(0);
-  face.setFaps(values);
+  driver.neutral();
 }
 
-micButton.addEventListener('click', () => { startMic().catch((e) => { ui.error.textContent = `microphone: ${e instanceof Error ? e.message : e}`; }); });
-wavInput.addEventListener('change', () => { const f = wavInput.files?.[0]; if (f) startWav(f).catch((e) => { ui.error.textContent = `wav: ${e instanceof Error ? e.message : e}`; }); });
+const failed = (what: string) => (e: unknown) => { ui.error.textContent = `${what}: ${e instanceof Error ? e.message : e}`; };
+micButton.addEventListener('click', () => { startMic().catch(failed('microphone')); });
+wavInput.addEventListener('change', () => { const f = wavInput.files?.[0]; if (f) startWav(f).catch(failed('wav')); });
 stopButton.addEventListener('click', stop);
 
 // ───── status (1 Hz) ─────
@@ -131,29 +138,35 @@ setInterval(() => {
   lastIn = client.bytesIn; lastOut = client.bytesOut;
   ui.bitrate.textContent = `${kin.toFixed(2)} / ${kout.toFixed(1)} kbit/s`;
   ui.frames.textContent = String(client.framesReceived);
-  const head = Number.isFinite(client.lastHeadroom) ? `, headroom ${(client.lastHeadroom * 1000).toFixed(0)} ms` : '';
-  ui.offset.textContent = offsetN ? `${(offsetSum / offsetN).toFixed(1)} ms${head}` : `—${head}`;
-  offsetSum = 0; offsetN = 0;
+  const head = Number.isFinite(client.lastHeadroom) ? `headroom ${(client.lastHeadroom * 1000).toFixed(0)} ms` : '';
+  const s = driver.probe.stats();
+  ui.offset.textContent = s.n ? `${s.mean.toFixed(1)} ms (p95 |${s.p95abs.toFixed(1)}|)${head ? `, ${head}` : ''}` : head || '—';
 }, 1000);
 
 // ───── render loop (allocation-free) ─────
 function frame(nowMs: number): void {
   if (client?.jitter && clock) {
-    const t = clock.now();
-    const state = client.jitter.sample(t, values);
-    // A/V offset: how far the depicted audio time is behind the audible one (0 while frames cover t)
-    const depicted = state === 'interpolated' ? t : Math.min(t, client.jitter.newestTime);
-    if (t >= 0 && state !== 'empty') { offsetSum += (t - depicted) * 1000; offsetN++; }
-    face.setFaps(values);
+    const audible = clock instanceof ContextPlayoutClock ? clock : null;
+    driver.step(nowMs, client.jitter, clock, audible ? (t) => audible.audibleAtMs(t) : undefined, streamEnd);
   } else if (demo && !fixed) {
-    const t = nowMs / 1000;
+    const t = nowMs / 1000, v = driver.values;
     const open = Math.max(0, Math.sin(2 * Math.PI * 2.1 * t)) * (0.6 + 0.4 * Math.sin(2 * Math.PI * 0.37 * t));
-    values[0] = 60 * open; values[1] = -420 * open;
-    values[2] = 40 * Math.sin(2 * Math.PI * 0.5 * t); values[3] = values[2];
-    face.setFaps(values);
+    v[0] = 60 * open; v[1] = -420 * open;
+    v[2] = 40 * Math.sin(2 * Math.PI * 0.5 * t); v[3] = v[2];
+    face.setFaps(v);
   }
   face.render();
   requestAnimationFrame(frame);
 }
 requestAnimationFrame(frame);
-(window as unknown as { __mouthpiece: unknown }).__mouthpiece = { face, ready: true, client: () => client };
+
+// Hooks for the browser tests (tests/test_browser_mirror.py): read-only views of the page's state.
+(window as unknown as { __mouthpiece: unknown }).__mouthpiece = {
+  face, driver, ready: true,
+  client: () => client,
+  mode: () => mode,
+  levelAt: (t: number) => levels?.levelAt(t) ?? -Infinity,
+  levelEnd: () => levels?.end ?? 0,
+  mouthBox: () => face.mouthBox(),
+  offsets: () => ({ ...driver.probe.stats(), held: driver.probe.held, blank: driver.probe.blank, values: driver.probe.values() }),
+};

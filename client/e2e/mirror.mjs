@@ -1,0 +1,85 @@
+// Real-browser test of the mirror page against a real server (run by tests/test_browser_mirror.py):
+//   node e2e/mirror.mjs --base http://127.0.0.1:PORT --wav F.wav [--shots DIR]
+// Chromium's fake microphone plays F.wav (speech with silence before and after, looped). Phase 1 (microphone):
+// the page connects, receives FAP frames, and the mouth region's pixels change while the depicted audio is
+// speech and stay still while it is silence. Phase 2 (the same WAV through the file picker, played back in
+// sync): the same pixel checks, and the A/V offset between when the face shows audio time t and when t is
+// audible (AudioContext output timestamp). Prints one JSON line; exit code 1 on any failure.
+import { launch, pageCrop, openPage, pageSampler, parseArgs, savePng, summarise, checkMotion } from './lib.mjs';
+import { join } from 'node:path';
+
+const args = parseArgs();
+const base = args.base, wav = args.wav, shots = args.shots;
+const micSeconds = Number(args['mic-seconds'] ?? 8.5), wavSeconds = Number(args['wav-seconds'] ?? 0);
+if (!base || !wav) { console.error('usage: mirror.mjs --base URL --wav FILE [--shots DIR]'); process.exit(2); }
+
+const PROBE = `() => {
+  const m = window.__mouthpiece, dr = m.driver;
+  const d = Number.isFinite(dr.depicted) ? dr.depicted : dr.audible;
+  const lv = (a, b) => { let x = -Infinity; for (let t = a; t <= b; t += 0.01) x = Math.max(x, m.levelAt(t)); return x; };
+  const ok = Number.isFinite(d) && d >= 0;
+  return { d: ok ? Math.round(d * 1000) / 1000 : null, state: dr.state,
+           speech: ok && lv(d - 0.03, d + 0.03) > -35, silence: ok && d + 0.4 < m.levelEnd() && lv(d - 0.4, d + 0.4) < -60 };
+}`;
+const BOX = '() => window.__mouthpiece.mouthBox()';
+
+const errors = [], failures = [], result = { base };
+const t0 = Date.now();
+const browser = await launch(wav);
+try {
+  const page = await openPage(browser, `${base}/`, errors);
+  await page.waitForFunction(() => window.__mouthpiece?.ready === true, null, { timeout: 30000 });
+  await page.waitForTimeout(300);
+  if (shots) await savePng(await page.evaluate(pageCrop, { boxExpr: BOX, canvasSel: '#face' }), join(shots, 'mirror-neutral.png'));
+
+  // ── phase 1: microphone ──
+  await page.click('#mic');
+  await page.waitForFunction(() => { const c = window.__mouthpiece.client(); return c && c.framesReceived > 0 && window.__mouthpiece.driver.depicted >= 0.2; }, null, { timeout: 60000 });
+  result.firstFrameS = (Date.now() - t0) / 1000;
+  const mic = await page.evaluate(pageSampler, { durationMs: micSeconds * 1000, intervalMs: 40, canvasSel: '#face', boxExpr: BOX, probeExpr: PROBE, keepBest: false });
+  result.mic = summarise(mic.samples);
+  result.mic.frames = await page.evaluate(() => window.__mouthpiece.client().framesReceived);
+  result.mic.connection = await page.textContent('#st-conn');
+  failures.push(...checkMotion(result.mic, 'microphone'));
+  if (!(result.mic.frames > 50)) failures.push(`microphone: only ${result.mic.frames} FAP frames received`);
+  await page.click('#stop');
+
+  // ── phase 2: the WAV file, played back in sync with the face ──
+  await page.setInputFiles('#wav', wav);
+  await page.waitForFunction(() => window.__mouthpiece.mode() === 'wav', null, { timeout: 60000 });
+  const wavMs = 1000 * (wavSeconds || 7) + 800;
+  const played = await page.evaluate(pageSampler, { durationMs: wavMs, intervalMs: 40, canvasSel: '#face', boxExpr: BOX, probeExpr: PROBE, keepBest: Boolean(shots) });
+  result.wav = summarise(played.samples);
+  failures.push(...checkMotion(result.wav, 'wav'));
+  const off = await page.evaluate(() => window.__mouthpiece.offsets());
+  const { values, ...stats } = off;
+  result.offsetMs = stats;
+  if (!(stats.n > 50)) failures.push(`A/V offset: only ${stats.n} frames measured`);
+  else if (!(Math.abs(stats.mean) <= 20 && stats.p95abs <= 20)) failures.push(`A/V offset mean ${stats.mean.toFixed(1)} ms, p95 |${stats.p95abs.toFixed(1)}| ms exceeds 20 ms`);
+  result.jitter = await page.evaluate(() => ({ ...window.__mouthpiece.client().jitter.stats }));
+  if (shots) {
+    if (played.bestPng) await savePng(played.bestPng, join(shots, 'mirror-mid-word.png'));
+    await page.setViewportSize({ width: 1000, height: 600 });
+    await page.waitForTimeout(800);
+    await page.screenshot({ path: join(shots, 'mirror-page.png') });
+  }
+  await page.click('#stop');
+} catch (e) {
+  failures.push(`driver: ${e.message.split('\n')[0]}`);
+  try {
+    const pg = browser.contexts()[0]?.pages()[0];
+    if (pg) result.state = await pg.evaluate(() => {
+      const m = window.__mouthpiece, c = m?.client?.();
+      return { conn: document.querySelector('#st-conn')?.textContent, error: document.querySelector('#st-error')?.textContent,
+               mode: m?.mode?.(), frames: c?.framesReceived, depicted: m?.driver?.depicted, audible: m?.driver?.audible, state: m?.driver?.state };
+    });
+  } catch { /* page gone */ }
+} finally {
+  await browser.close();
+}
+result.errors = errors;
+if (errors.length) failures.push(...errors.map((e) => `page error: ${e}`));
+result.failures = failures;
+result.seconds = (Date.now() - t0) / 1000;
+console.log(JSON.stringify(result));
+process.exit(failures.length ? 1 : 0);
