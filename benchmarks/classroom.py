@@ -8,8 +8,11 @@ audio and FAP frames.
 Printed per scenario: server CPU (cores, all instances; plus Redis when used), p50/p99 added latency of
 relayed audio (chunk arrives at a listener − the speaker sent it) and of FAP frames (frame for sample t arrives
 − audio up to t + the algorithmic latency was sent), for listeners on the speaker's instance and on the other
-one, bytes/s per listener (down) and per speaker (up), drops. The clients run in worker processes on the same
-machine (they compete with the servers for its cores: read the CPU figures with that in mind).
+one, bytes/s per listener (down) and per speaker (up), drops. Two listeners per room ("probes": one on the
+speaker's instance, one on the other) parse every message and measure latency; the others read their sockets
+raw and only count bytes, so the client side stays cheap while the server still frames and sends every
+message to every listener. The clients run in worker processes on the same machine and compete with the
+servers for its cores: read the figures with that in mind.
 """
 
 from __future__ import annotations
@@ -98,8 +101,44 @@ def start_server(port: int, data_dir: Path, bundle: Path | None, env_extra: dict
 # ───────────────────────────── clients (worker processes) ─────────────────────────────
 
 
+async def bulk_listener(url: str, room: str, name: str, t_measure: float, stop: asyncio.Event, out: list) -> None:
+    """A listener that reads its socket as fast as it can and only counts bytes (no WebSocket parsing): the
+    server still frames and sends every message to it, the client costs next to nothing."""
+    import base64
+
+    from mouthpiece.wire import codec
+    from mouthpiece.wire import stream_pb2 as pb
+
+    host, port = url.removeprefix("ws://").split(":")
+    reader, writer = await asyncio.open_connection(host, int(port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    writer.write((f"GET /ws/classroom/{room} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                  f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    await reader.readuntil(b"\r\n\r\n")
+    for msg in (codec.hello(sample_rate=0, fap_rate=25.0),
+                pb.ClientMessage(join=pb.Join(room=room, display_name=name, role=pb.ROLE_STUDENT))):
+        payload = codec.encode_message(msg)
+        mask = os.urandom(4)
+        writer.write(bytes([0x82, 0x80 | len(payload)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload)))
+    await writer.drain()
+    down = 0
+    try:
+        while not stop.is_set():
+            try:
+                data = await asyncio.wait_for(reader.read(1 << 16), 0.5)
+            except TimeoutError:
+                continue
+            if not data:
+                break
+            if time.monotonic() >= t_measure:
+                down += len(data)
+    finally:
+        out.append(down)
+        writer.transport.abort()
+
+
 async def run_room(room: str, speaker_url: str, listener_urls: list[str], pcm: np.ndarray, offset: int,
-                   seconds: float, chunk: int, start_at: float, warmup_s: float) -> dict:
+                   seconds: float, chunk: int, start_at: float, warmup_s: float, probes: int = 2) -> dict:
     from websockets.asyncio.client import connect
 
     from mouthpiece.wire import codec
@@ -123,7 +162,12 @@ async def run_room(room: str, speaker_url: str, listener_urls: list[str], pcm: n
     speaker, ready, sstate = await join(speaker_url, "speaker")
     latency_samples = ready.algorithmic_latency_samples
     period = ready.faps.frame_period_samples
-    listeners = [await join(u, f"l{i}") for i, u in enumerate(listener_urls)]
+    probe_urls = listener_urls[:probes]
+    listeners = [await join(u, f"probe{i}") for i, u in enumerate(probe_urls)]
+    stop = asyncio.Event()
+    bulk_down: list[int] = []
+    bulk = [asyncio.create_task(bulk_listener(u, room, f"l{i}", start_at + warmup_s, stop, bulk_down))
+            for i, u in enumerate(listener_urls[probes:])]
 
     async def drain_speaker():
         async for _ in speaker:  # own FapFrames and presence
@@ -155,11 +199,12 @@ async def run_room(room: str, speaker_url: str, listener_urls: list[str], pcm: n
                             result["fap_lat"][where].append(now - sent_at[j])
         except Exception:  # noqa: BLE001
             result["errors"] += 1
-        result["audio_got"].append(got)
-        result["down_bytes"].append(down)
+        finally:
+            result["audio_got"].append(got)
+            result["down_bytes"].append(down)
 
     tasks = [asyncio.create_task(listen(ws, "local" if url == speaker_url else "remote"))
-             for (ws, _, _), url in zip(listeners, listener_urls)]
+             for (ws, _, _), url in zip(listeners, probe_urls)]
     drainer = asyncio.create_task(drain_speaker())
     await asyncio.sleep(max(0.0, start_at - time.monotonic()))
     up = 0
@@ -180,6 +225,10 @@ async def run_room(room: str, speaker_url: str, listener_urls: list[str], pcm: n
     except TimeoutError:
         for t in tasks:
             t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    stop.set()
+    await asyncio.gather(*bulk, return_exceptions=True)
+    result["down_bytes"].extend(bulk_down)
     drainer.cancel()
     for ws, _, _ in listeners:
         await ws.close()
