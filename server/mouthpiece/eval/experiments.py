@@ -168,12 +168,25 @@ def run_cross_speaker(speakers: dict[str, list[Observations]], config: Experimen
     return matrix
 
 
+def trainable(segments: Sequence[Observations], config: ExperimentConfig) -> bool:
+    """Whether every training fold has enough frames for ``config.n_states`` states."""
+    if len(segments) < 2:
+        return False
+    return all(sum(len(o) for o in train) >= 5 * config.n_states for train, _ in folds_of(segments, config.folds))
+
+
 def pooled_speaker_cv(speakers: dict[str, list[Observations]], config: ExperimentConfig, systems=("hmm",)) -> dict:
-    """Speaker-dependent held-out figures pooled over speakers: mean of per-speaker metrics."""
-    per = [cross_validate(segs, config, systems) for segs in speakers.values() if len(segs) >= 2]
+    """Speaker-dependent held-out figures pooled over speakers: mean of per-speaker metrics.
+
+    Speakers with too little data for the number of states are left out (and counted)."""
+    usable = [segs for segs in speakers.values() if trainable(segs, config)]
+    if not usable:
+        return {s: {"nmse": float("nan"), "r": float("nan"), "paper_mse": float("nan"), "speakers": 0} for s in systems}
+    per = [cross_validate(segs, config, systems) for segs in usable]
     out = {}
     for s in systems:
         out[s] = {m: round(float(np.mean([p[s][m] for p in per])), 4) for m in ("nmse", "r", "paper_mse")}
+        out[s]["speakers"] = len(per)
     return out
 
 

@@ -23,10 +23,16 @@ from .experiments import (
 )
 
 
+MIN_SPEAKER_MINUTES = 0.25
+"""Speaker-dependent experiments use speakers with at least this much data (15 s)."""
+
+
 def _speakers(corpus: Path, features: FeatureConfig, config: ExperimentConfig, min_segments: int = 2):
     obs = load_corpus_observations(corpus, features)
     speakers = by_speaker(segment(obs, config.segment_s, features.frame_rate))
-    return {s: v for s, v in speakers.items() if len(v) >= min_segments}, speakers
+    min_frames = MIN_SPEAKER_MINUTES * 60 * features.frame_rate
+    dependent = {s: v for s, v in speakers.items() if len(v) >= min_segments and sum(len(o) for o in v) >= min_frames}
+    return dependent, speakers
 
 
 def run_experiments(corpus: str | Path, out_dir: str | Path, quick: bool = False, log=print) -> dict:
@@ -36,7 +42,7 @@ def run_experiments(corpus: str | Path, out_dir: str | Path, quick: bool = False
     config = ExperimentConfig(n_iter=15 if quick else 30, frame_rate=paper.frame_rate)
     t0 = time.perf_counter()
     dependent, everyone = _speakers(corpus, paper, config)
-    log(f"{len(everyone)} speakers, {len(dependent)} with >= 2 segments of <= {config.segment_s} s")
+    log(f"{len(everyone)} speakers, {len(dependent)} with >= {MIN_SPEAKER_MINUTES * 60:g} s of data in >= 2 segments")
     results: dict = {"corpus": str(corpus), "config": config.__dict__, "speakers": {
         s: {"segments": len(v), "minutes": round(sum(len(o) for o in v) / paper.frame_rate / 60, 2)} for s, v in everyone.items()
     }}
@@ -113,7 +119,8 @@ def _plots(dependent, config, results, out_dir: Path) -> None:
 
 
 def _row(name, r):
-    return f"| {name} | {r['paper_mse']:.3f} | {r['nmse']:.3f} | {r['r']:.3f} |"
+    note = f" ({r['speakers']} speakers)" if "speakers" in r else ""
+    return f"| {name}{note} | {r['paper_mse']:.3f} | {r['nmse']:.3f} | {r['r']:.3f} |"
 
 
 def render_markdown(results: dict) -> str:
