@@ -6,6 +6,7 @@ import math
 import sys
 import warnings
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from numbers import Integral, Real
 
@@ -22,6 +23,20 @@ _INITS = ("kmeans", "params")
 _MIN_OCCUPANCY = 1e-10  # expected frames below which a component keeps its previous parameters
 _SCATTER_MAX_ELEMENTS = 32_000_000  # precompute x x^T per frame only below this size
 FORMAT_VERSION = 1
+
+
+def _single_threaded_blas():
+    """Limit BLAS to one thread for the duration of a fit (if threadpoolctl is installed).
+
+    The E/M-step matrix products are small (K x T x D^2); multi-threaded OpenBLAS made a fit
+    iteration 2-2.5x slower on a loaded 2-core machine (threads spin while competing for cores)
+    and was no faster on an idle one.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it BLAS keeps its own thread count
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 class ConvergenceWarning(UserWarning):
@@ -166,6 +181,11 @@ class JointHMM:
         Print each iteration's log-likelihood to stderr.
     progress : callable(iteration, log_likelihood) or None
         Called after every EM iteration (1-based iteration), e.g. for a progress bar.
+
+    Notes
+    -----
+    ``fit`` runs BLAS single-threaded while it iterates (via threadpoolctl when installed; the
+    limit is process-wide for the duration of the call and restored afterwards).
 
     Attributes
     ----------
@@ -529,13 +549,14 @@ class JointHMM:
             self._init_from_params(D)
         self.monitor_ = ConvergenceMonitor(float(self.tol), int(self.n_iter), bool(self.verbose))
         center, Xc, XX = self._scatter_basis(X)
-        for it in range(int(self.n_iter)):
-            logprob = self._em_step(X, lengths, center, Xc, XX)
-            self.monitor_.report(logprob)
-            if self.progress is not None:
-                self.progress(it + 1, logprob)
-            if self.monitor_.converged:
-                break
+        with _single_threaded_blas():
+            for it in range(int(self.n_iter)):
+                logprob = self._em_step(X, lengths, center, Xc, XX)
+                self.monitor_.report(logprob)
+                if self.progress is not None:
+                    self.progress(it + 1, logprob)
+                if self.monitor_.converged:
+                    break
         return self
 
     # ---------------------------------------------------------------- inference
