@@ -1,9 +1,11 @@
 import { resolve } from 'node:path';
 import { defineConfig } from 'vitest/config';
 
-// Two pages: the mirror (index.html) and the classroom.  Relative base so the server can mount dist/ anywhere.
+// Two pages: the mirror (index.html, served at /) and the classroom (classroom.html, served at /classroom/{room}).
+// Absolute base: /classroom/{room} is one level down, so relative asset URLs would miss; MOUTHPIECE_CLIENT_BASE
+// builds for a server that mounts the client under another prefix.
 export default defineConfig({
-  base: './',
+  base: process.env.MOUTHPIECE_CLIENT_BASE ?? '/',
   build: {
     outDir: 'dist',
     emptyOutDir: true,

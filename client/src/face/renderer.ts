@@ -34,6 +34,8 @@ export class FaceRenderer {
   private readonly lowerTeethRest: THREE.Vector3;
   private readonly innerLowerLip: number;
   private bound: BoundFaps;
+  private dirty = true;
+  private readonly shown = new Float32Array(68);
 
   constructor(readonly canvas: HTMLCanvasElement, opts: FaceRendererOptions = {}) {
     this.mesh = loadCanonicalFace();
@@ -155,10 +157,16 @@ export class FaceRenderer {
   /** Bind the stream's FAP ids (order of the values passed to setFaps). */
   bindFaps(ids: readonly number[]): void {
     this.bound = this.deformer.bind(ids);
+    this.dirty = true;
   }
 
   /** Deform the face for one frame of FAP values (in FAPU, order of bindFaps). Allocation-free. */
   setFaps(values: ArrayLike<number>): void {
+    let same = !this.dirty && values.length <= this.shown.length;
+    for (let i = 0; same && i < values.length; i++) same = this.shown[i] === values[i];
+    if (same) return; // nothing moved: keep the mesh (and skip the next render)
+    for (let i = 0; i < values.length && i < this.shown.length; i++) this.shown[i] = values[i];
+    this.dirty = true;
     this.deformer.apply(this.bound, values, this.faceView);
     computeNormals(this.positions, this.allIndices, this.normals);
     (this.geometry.attributes.position as THREE.BufferAttribute).needsUpdate = true;
@@ -192,14 +200,19 @@ export class FaceRenderer {
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
+    this.dirty = true;
   }
 
-  render(): void {
+  /** Draw the frame if anything changed since the last draw (`force`: always). The canvas keeps its pixels. */
+  render(force = false): void {
+    if (!this.dirty && !force) return;
     this.renderer.render(this.scene, this.camera);
+    this.dirty = false;
   }
 
   dispose(): void {
     this.renderer.dispose();
+    this.renderer.forceContextLoss(); // free the WebGL context now (browsers cap how many a page may hold)
     this.geometry.dispose();
   }
 }

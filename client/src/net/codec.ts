@@ -4,11 +4,12 @@
 import { create, fromBinary, toBinary } from '@bufbuild/protobuf';
 import {
   ClientMessageSchema, ErrorCode, FapFramesSchema, HelloSchema, Role, SampleEncoding, ServerMessageSchema,
-  type ClientMessage, type FapFrames, type FapStream, type Hello, type ServerMessage,
+  type AudioChunk, type ClientMessage, type FapFrames, type FapStream, type Hello, type Participant, type Presence,
+  type ServerMessage, Presence_Event,
 } from './gen/mouthpiece/v1/stream_pb';
 
-export { ErrorCode, SampleEncoding, Role };
-export type { ClientMessage, ServerMessage, FapFrames, FapStream, Hello };
+export { ErrorCode, SampleEncoding, Role, Presence_Event as PresenceEvent };
+export type { AudioChunk, ClientMessage, ServerMessage, FapFrames, FapStream, Hello, Participant, Presence };
 
 export const PROTOCOL_VERSION = 1;
 export const MAX_MESSAGE_BYTES = 65536;
@@ -122,6 +123,18 @@ export function helloMessage(opts: { modelId?: string; sampleRate: number; fapRa
 
 export function audioMessage(sequence: number, samples: Uint8Array): ClientMessage {
   return create(ClientMessageSchema, { message: { case: 'audio', value: { sequence, samples } } });
+}
+
+export function joinMessage(opts: { room: string; displayName: string; role: Role }): ClientMessage {
+  return create(ClientMessageSchema, { message: { case: 'join', value: { room: opts.room, displayName: opts.displayName, role: opts.role } } });
+}
+
+export function muteMessage(muted: boolean): ClientMessage {
+  return create(ClientMessageSchema, { message: { case: 'mute', value: { muted } } });
+}
+
+export function leaveMessage(): ClientMessage {
+  return create(ClientMessageSchema, { message: { case: 'leave', value: {} } });
 }
 
 export function endMessage(): ClientMessage {

@@ -63,6 +63,12 @@ export class JitterBuffer {
     return this.count ? this.times[(this.head + this.count - 1) % this.capacity] : -Infinity;
   }
 
+  /** The playout clock jumped back to audio time t: frames at or after t are accepted again. */
+  rewind(t: number): void {
+    if (t < this.shownUntil) this.shownUntil = t;
+    if (t < this.lastTime) this.lastTime = t;
+  }
+
   reset(): void {
     this.head = 0; this.count = 0; this.shownUntil = -Infinity; this.lastTime = -Infinity; this.last.fill(0);
   }
