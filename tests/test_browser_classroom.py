@@ -32,7 +32,7 @@ def test_classroom_two_browsers(tmp_path):
         shots = REPO / "docs" / "screenshots"
         shots.mkdir(parents=True, exist_ok=True)
         args += ["--shots", str(shots)]
-    with running_server(tmp_path, rooms=True) as base:
+    with running_server(tmp_path) as base:
         result = run_driver("classroom.mjs", "--base", base, *args, timeout_s=160, log_path=tmp_path / "server.log")
     print_result("classroom", result)
     assert not result["failures"], "\n".join(result["failures"])

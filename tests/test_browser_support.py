@@ -93,39 +93,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-# Launch code for the server subprocess: the product's app (create_app), plus the classroom router when the
-# app does not include it yet (the rooms router is wired into create_app by the api layer; until then the
-# test mounts it the same way), then uvicorn as `mouthpiece serve` runs it.
-_LAUNCH = r"""
-import sys
-from mouthpiece.api.logs import configure_logging
-from mouthpiece.api.server import uvicorn_config
-from mouthpiece.api.settings import Settings
-import uvicorn
-settings = Settings(host="127.0.0.1", port=int(sys.argv[1]), data_dir=sys.argv[2], dev_mode=True, log_level="warning")
-configure_logging(settings.log_level)
-config = uvicorn_config(settings)
-app = config.app
-if sys.argv[3] == "rooms" and not any(getattr(r, "path", "") == "/ws/classroom/{room}" for r in app.router.routes):
-    from starlette.routing import Mount
-    from mouthpiece.rooms.router import build_rooms_router
-    app.include_router(build_rooms_router())
-    mounts = [r for r in app.router.routes if isinstance(r, Mount) and r.path == ""]
-    for m in mounts:  # the client's static mount at / must stay last
-        app.router.routes.remove(m)
-        app.router.routes.append(m)
-    print("launcher: mounted the rooms router (create_app does not include it)", file=sys.stderr, flush=True)
-uvicorn.Server(config).run()
-"""
+# The server exactly as `mouthpiece serve` runs it (main() of mouthpiece.api.server), in dev mode.
+_LAUNCH = "import sys; from mouthpiece.api.server import main; sys.exit(main(sys.argv[1:]))"
 
 
 @contextlib.contextmanager
-def running_server(tmp: Path, *, rooms: bool = False, timeout_s: float = 45.0) -> Iterator[str]:
+def running_server(tmp: Path, *, timeout_s: float = 45.0) -> Iterator[str]:
     """A real server on a free loopback port; yields its base URL; stops it (SIGTERM, then SIGKILL)."""
     port = free_port()
     log = open(tmp / "server.log", "w")
     env = {**os.environ, "MOUTHPIECE_DEV_MODE": "1", "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([str(PYTHON), "-c", _LAUNCH, str(port), str(tmp / "data"), "rooms" if rooms else "-"],
+    proc = subprocess.Popen([str(PYTHON), "-c", _LAUNCH, "--host", "127.0.0.1", "--port", str(port), "--dev",
+                             "--data-dir", str(tmp / "data"), "--log-level", "warning"],
                             cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:

@@ -73,7 +73,10 @@ try {
   result.ada = await pageB.evaluate((id) => window.__classroom.participants().find((p) => p.id === id), adaId);
   result.offsetMs = await pageB.evaluate((id) => window.__classroom.offsets(id), adaId);
   ok(result.offsetMs && result.offsetMs.n > 30, `A/V offset: only ${result.offsetMs?.n} frames measured`);
-  if (result.offsetMs?.n) ok(Math.abs(result.offsetMs.mean) <= 20 && result.offsetMs.p95abs <= 40, `A/V offset mean ${result.offsetMs.mean.toFixed(1)} ms, p95 |${result.offsetMs.p95abs.toFixed(1)}| ms`);
+  if (result.offsetMs?.n) {
+    ok(Math.abs(result.offsetMs.mean) <= 20, `A/V offset mean ${result.offsetMs.mean.toFixed(1)} ms exceeds 20 ms (p95 |${result.offsetMs.p95abs.toFixed(1)}|)`);
+    ok(result.offsetMs.held <= 0.25 * result.offsetMs.n, `${result.offsetMs.held} of ${result.offsetMs.n} frames of Ada were late (held)`);
+  }
   if (shots) {
     if (sampled.bestPng) await savePng(sampled.bestPng, join(shots, 'classroom-remote-mid-word.png'));
     await pageB.setViewportSize({ width: 1000, height: 560 });

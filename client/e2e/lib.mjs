@@ -58,6 +58,7 @@ export function pageSampler({ durationMs, intervalMs, canvasSel, boxExpr, probeE
     return out;
   };
   const mad = (a, b) => { let s = 0; for (let i = 0; i < a.length; i++) s += Math.abs(a[i] - b[i]); return s / a.length; };
+  const mean = (a) => { let s = 0; for (let i = 0; i < a.length; i++) s += a[i]; return s / a.length; };
   const neutral = grab();
   let prev = neutral, prevState = '', best = -1, bestPng = null, lastShot = 0;
   const samples = [];
@@ -67,7 +68,8 @@ export function pageSampler({ durationMs, intervalMs, canvasSel, boxExpr, probeE
       const now = performance.now();
       const cur = grab();
       const p = probe();
-      const s = { ms: Math.round(now - t0), toNeutral: mad(cur, neutral), toPrev: mad(cur, prev), ...p };
+      // darkness: an open mouth shows the dark cavity (needs no neutral reference)
+      const s = { ms: Math.round(now - t0), toNeutral: mad(cur, neutral), toPrev: mad(cur, prev), dark: 255 - mean(cur), ...p };
       // silence counts only between two frames that both showed FAP frames (not the first jump from neutral)
       s.silence = Boolean(p.silence) && p.state === 'interpolated' && prevState === 'interpolated';
       samples.push(s);
@@ -146,7 +148,8 @@ export function recordFrames({ jitterExpr, k }) {
 }
 
 /**
- * A/V lag seen in pixels: the lag L (ms) that best aligns the rendered mouth (`toNeutral` of each sample) with the
+ * A/V lag seen in pixels: the lag L (ms) that best aligns the rendered mouth (`dark`: how dark the mouth region
+ * is, i.e. how much cavity shows) with the
  * FAP track at the audio time audible when that frame is shown (`aud`, s) minus L — Pearson r over lags
  * -maxMs..maxMs in 5 ms steps, parabolic refinement at the peak. L > 0: the face shows audio from L ms ago.
  */
@@ -162,7 +165,7 @@ export function pixelLag(samples, frames, maxMs = 200) {
   const use = samples.filter((s) => Number.isFinite(s.aud) && s.state === 'interpolated');
   const corr = (L) => {
     const xs = [], ys = [];
-    for (const s of use) { const v = at(s.aud - L / 1000); if (Number.isFinite(v)) { xs.push(s.toNeutral); ys.push(Math.abs(v)); } }
+    for (const s of use) { const v = at(s.aud - L / 1000); if (Number.isFinite(v)) { xs.push(s.dark); ys.push(Math.abs(v)); } }
     const n = xs.length;
     if (n < 20) return NaN;
     const mx = xs.reduce((a, b) => a + b) / n, my = ys.reduce((a, b) => a + b) / n;
