@@ -4,6 +4,8 @@ we stop and restart)."""
 
 from __future__ import annotations
 
+import contextlib
+
 import asyncio
 import socket
 
@@ -142,10 +144,13 @@ def test_classroom_protocol_errors(server, case):
                                                                       role=pb.ROLE_STUDENT)))
             if case == "no_hello":
                 await ws.send(join)
+            elif case == "bad_url_room":
+                # the server may refuse the URL before it reads anything: sending can already fail
+                with contextlib.suppress(websockets.ConnectionClosed):
+                    await ws.send(codec.encode_message(codec.hello(sample_rate=0)))
             else:
                 await ws.send(codec.encode_message(codec.hello(sample_rate=0)))
-                if case != "bad_url_room":
-                    assert codec.decode_server_message(await ws.recv()).WhichOneof("message") == "ready"
+                assert codec.decode_server_message(await ws.recv()).WhichOneof("message") == "ready"
                 if case == "room_mismatch":
                     await ws.send(codec.encode_message(pb.ClientMessage(join=pb.Join(
                         room="elsewhere", display_name="x", role=pb.ROLE_STUDENT))))

@@ -30,6 +30,7 @@ import numpy as np
 from fastapi import APIRouter, WebSocket
 
 from mouthpiece.errors import InputError, ModelError
+from mouthpiece.wire.hello import choose_output_step, open_stream  # noqa: F401 (choose_output_step re-exported)
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.codec import ErrorCode, WireError
@@ -65,21 +66,6 @@ class _Disconnected(Exception):
     def __init__(self, code: int | None) -> None:
         super().__init__(f"client disconnected (code {code})")
         self.code = code
-
-
-def choose_output_step(feature_rate: float, fap_rate: float) -> int:
-    """Decimation step from the model's feature rate to the FAP rate a client asked for (0 = feature rate).
-
-    The output rate must divide the feature rate (an exact decimation of the smoothed track), so the server
-    picks the nearest such rate: step = round(feature_rate / fap_rate) >= 1.
-    """
-    if not math.isfinite(fap_rate) or fap_rate < 0 or fap_rate > feature_rate + 1e-9:
-        raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE,
-                        f"Hello.fap_rate {fap_rate!r} is outside 0 (model default) .. {feature_rate:g} fps, "
-                        f"the model's feature rate")
-    if fap_rate == 0:
-        return 1
-    return max(1, int(math.floor(feature_rate / fap_rate + 0.5)))
 
 
 class Connection:
@@ -228,8 +214,6 @@ class Connection:
                                                               f"(only AudioChunk and End after Hello)")
 
     async def start(self, hello: pb.Hello) -> None:
-        from mouthpiece.synth.stream import StreamSession
-
         try:
             model_id = self.registry.resolve(hello.model_id)
         except LookupError as exc:
@@ -238,29 +222,11 @@ class Connection:
             model = await self.registry.get_synthesis_model(model_id)
         except ModelError as exc:
             raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be loaded: {exc}") from None
-        config = model.feature_config
-        sr = int(config.sr)
-        if hello.sample_rate not in (0, sr):
-            raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE,
-                            f"Hello.sample_rate {hello.sample_rate} Hz: model {model_id!r} runs at {sr} Hz; "
-                            f"resample on the client (or send 0 to use the model's rate)")
-        feature_rate = float(config.frame_rate)
-        step = choose_output_step(feature_rate, hello.fap_rate)
-        try:
-            session = StreamSession(model, input_rate=sr, output_rate=feature_rate / step)
-            fmt = codec.default_fap_format(model.fap_ids, sample_rate=sr,
-                                           frame_period_samples=int(config.hop_length) * step,
-                                           keyframe_interval=max(1, int(round(feature_rate / step))))
-        except InputError as exc:
-            raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {hello.fap_rate!r}: {exc}") from None
-        except ValueError as exc:
-            raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be streamed: {exc}") from None
+        opened = open_stream(model, hello, model_id=model_id, model_name=model.name,
+                             max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
+        session, fmt, ready = opened.session, opened.fmt, opened.ready
         self.session, self.model_id = session, model_id
         self.encoder = codec.FapEncoder(fmt)
-        ready = pb.Ready(protocol_version=codec.PROTOCOL_VERSION, model_id=model_id, model_name=model.name,
-                         sample_rate=sr, encoding=pb.SAMPLE_ENCODING_PCM16LE, feature_rate=feature_rate,
-                         algorithmic_latency_samples=int(session.latency_samples), faps=fmt.to_pb(),
-                         max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
         data = codec.encode_message(pb.ServerMessage(ready=ready))
         await self.ws.send_bytes(data)
         self.bytes_out += len(data)

@@ -44,6 +44,7 @@ from mouthpiece.errors import InputError, ModelError
 from mouthpiece.rooms.backend import backend_from_url
 from mouthpiece.rooms.cluster import Cluster
 from mouthpiece.rooms.hub import Hub, Member, ParticipantInfo, RoomFullError, VoiceActivity, pump
+from mouthpiece.wire.hello import open_stream
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.codec import ErrorCode, WireError
@@ -92,16 +93,6 @@ async def registry_models(app, model_id: str) -> ResolvedModel:
 
 class _Disconnected(Exception):
     pass
-
-
-def _output_step(feature_rate: float, fap_rate: float) -> int:
-    """Decimation from the feature rate to the requested FAP rate (same rule as /ws/synthesize)."""
-    if fap_rate == 0:
-        return 1
-    if fap_rate > feature_rate + 1e-9:
-        raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {fap_rate!r} is above the model's "
-                                                        f"feature rate {feature_rate:g} fps")
-    return max(1, int(np.floor(feature_rate / fap_rate + 0.5)))
 
 
 class ClassroomConnection:
@@ -185,36 +176,17 @@ class ClassroomConnection:
                                 f"{case} is not accepted after Join (AudioChunk, Mute, Leave or End)")
 
     async def start(self, hello: pb.Hello) -> None:
-        from mouthpiece.synth import StreamSession
-
         try:
             resolved = await self.provider(self.ws.app, hello.model_id)
         except LookupError as exc:
             raise WireError(ErrorCode.UNKNOWN_MODEL, str(exc).strip("'\"")) from None
         except ModelError as exc:
             raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {hello.model_id!r} cannot be loaded: {exc}") from None
-        model = resolved.model
-        config = model.feature_config
-        sr = int(config.sr)
-        if hello.sample_rate not in (0, sr):
-            raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE,
-                            f"Hello.sample_rate {hello.sample_rate} Hz: model {resolved.model_id!r} runs at "
-                            f"{sr} Hz; resample on the client (or send 0 to use the model's rate)")
-        feature_rate = float(config.frame_rate)
-        step = _output_step(feature_rate, hello.fap_rate)
-        try:
-            self.session = StreamSession(model, input_rate=sr, output_rate=feature_rate / step)
-            self.fmt = codec.default_fap_format(model.fap_ids, sample_rate=sr,
-                                                frame_period_samples=int(config.hop_length) * step,
-                                                keyframe_interval=max(1, int(round(feature_rate / step))))
-        except InputError as exc:
-            raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {hello.fap_rate!r}: {exc}") from None
+        opened = open_stream(resolved.model, hello, model_id=resolved.model_id, model_name=resolved.name,
+                             max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
+        self.session, self.fmt, ready = opened.session, opened.fmt, opened.ready
         self.encoder = codec.FapEncoder(self.fmt)
-        self.sample_rate, self.model_id = sr, resolved.model_id
-        ready = pb.Ready(protocol_version=codec.PROTOCOL_VERSION, model_id=resolved.model_id,
-                         model_name=resolved.name, sample_rate=sr, encoding=pb.SAMPLE_ENCODING_PCM16LE,
-                         feature_rate=feature_rate, algorithmic_latency_samples=int(self.session.latency_samples),
-                         faps=self.fmt.to_pb(), max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
+        self.sample_rate, self.model_id = opened.sample_rate, resolved.model_id
         await self.ws.send_bytes(codec.encode_message(pb.ServerMessage(ready=ready)))
 
     async def join(self, join: pb.Join) -> None:

@@ -1,0 +1,70 @@
+"""Protocol negotiation: the one place where a client's Hello becomes a StreamSession, its FAP format
+and the Ready reply, for both sockets (/ws/synthesize and /ws/classroom/{room})."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from mouthpiece.errors import InputError
+from mouthpiece.synth import StreamSession, SynthesisModel
+from mouthpiece.wire import codec
+from mouthpiece.wire import stream_pb2 as pb
+from mouthpiece.wire.codec import ErrorCode, WireError
+
+
+def choose_output_step(feature_rate: float, fap_rate: float) -> int:
+    """Decimation step from the model's feature rate to the FAP rate a client asked for (0 = feature rate).
+
+    The output rate must divide the feature rate (an exact decimation of the smoothed track), so the server
+    picks the nearest such rate: step = round(feature_rate / fap_rate) >= 1.
+    """
+    if not math.isfinite(fap_rate) or fap_rate < 0 or fap_rate > feature_rate + 1e-9:
+        raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE,
+                        f"Hello.fap_rate {fap_rate!r} is outside 0 (model default) .. {feature_rate:g} fps, "
+                        f"the model's feature rate")
+    if fap_rate == 0:
+        return 1
+    return max(1, int(math.floor(feature_rate / fap_rate + 0.5)))
+
+
+@dataclass
+class OpenedStream:
+    session: StreamSession
+    fmt: codec.FapFormat
+    ready: pb.Ready
+
+    @property
+    def sample_rate(self) -> int:
+        return int(self.ready.sample_rate)
+
+
+def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_name: str,
+                max_audio_chunk_samples: int) -> OpenedStream:
+    """Validate ``hello`` against ``model`` and build the session, FAP format and Ready message.
+
+    Raises WireError (UNSUPPORTED_SAMPLE_RATE, UNSUPPORTED_FAP_RATE, UNKNOWN_MODEL) with a message that
+    names the value.
+    """
+    config = model.feature_config
+    sr = int(config.sr)
+    if hello.sample_rate not in (0, sr):
+        raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE,
+                        f"Hello.sample_rate {hello.sample_rate} Hz: model {model_id!r} runs at {sr} Hz; "
+                        f"resample on the client (or send 0 to use the model's rate)")
+    feature_rate = float(config.frame_rate)
+    step = choose_output_step(feature_rate, hello.fap_rate)
+    try:
+        session = StreamSession(model, input_rate=sr, output_rate=feature_rate / step)
+        fmt = codec.default_fap_format(model.fap_ids, sample_rate=sr,
+                                       frame_period_samples=int(config.hop_length) * step,
+                                       keyframe_interval=max(1, int(round(feature_rate / step))))
+    except InputError as exc:
+        raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {hello.fap_rate!r}: {exc}") from None
+    except ValueError as exc:
+        raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be streamed: {exc}") from None
+    ready = pb.Ready(protocol_version=codec.PROTOCOL_VERSION, model_id=model_id, model_name=model_name,
+                     sample_rate=sr, encoding=pb.SAMPLE_ENCODING_PCM16LE, feature_rate=feature_rate,
+                     algorithmic_latency_samples=int(session.latency_samples), faps=fmt.to_pb(),
+                     max_audio_chunk_samples=max_audio_chunk_samples)
+    return OpenedStream(session, fmt, ready)
