@@ -49,11 +49,11 @@ class SynthesisModel:
 
     @cached_property
     def log_startprob(self) -> np.ndarray:
-        return self.avmap.audio_hmm._log_startprob()
+        return self.avmap.audio_hmm.log_startprob_
 
     @cached_property
     def log_transmat(self) -> np.ndarray:
-        return self.avmap.audio_hmm._log_transmat()
+        return self.avmap.audio_hmm.log_transmat_
 
     @property
     def n_faps(self) -> int:
@@ -67,9 +67,9 @@ class SynthesisModel:
         means = np.ascontiguousarray(hmm.means_.reshape(N * M, D))
         if hmm.covariance_type == "diag":
             variances = np.diagonal(hmm.covars_, axis1=-2, axis2=-1).reshape(N * M, D)
-            return "diag", means, variances, None, hmm._log_weights()
+            return "diag", means, variances, None, hmm.log_weights_
         inv_chol, log_det = kernels.cholesky_precisions(hmm.covars_.reshape(N * M, D, D))
-        return "full", means, inv_chol, log_det, hmm._log_weights()
+        return "full", means, inv_chol, log_det, hmm.log_weights_
 
     def audio_log_frame_prob(self, audio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(log_b (T, N), log_resp (T, N, M))`` of trusted audio frames, as the audio HMM computes them."""
