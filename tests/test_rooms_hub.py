@@ -103,6 +103,28 @@ def test_join_tells_the_others_and_room_state_lists_everyone_else():
     run(main())
 
 
+def test_participant_latency_travels_in_room_state_presence_and_between_instances():
+    async def main():
+        hub = Hub(node="n1")
+        ada = info(1, "Ada", pb.ROLE_TEACHER)
+        ada.latency_samples = 1760
+        a = hub.join("r", ada)
+        bob = info(2, "Bob")  # latency unknown: 0 on the wire (the field's default)
+        b = hub.join("r", bob)
+        state = codec.decode_server_message(hub.room_state(b)).room_state
+        assert [(p.id, p.algorithmic_latency_samples) for p in state.participants] == [(1, 1760)]
+        cyd = info(3, "Cyd")
+        cyd.latency_samples = 2400
+        hub.join("r", cyd)
+        joined = [m.presence.participant for m in drain(a) if m.WhichOneof("message") == "presence"]
+        assert [(p.id, p.algorithmic_latency_samples) for p in joined] == [(2, 0), (3, 2400)]
+        update = codec.decode_server_message(hub.update(a, muted=True)).presence.participant
+        assert update.algorithmic_latency_samples == 1760 and update.muted
+        back = ParticipantInfo.from_pb(ada.to_pb(), node="n2")  # what another instance learns
+        assert back.latency_samples == 1760 and back.to_pb() == ada.to_pb()
+    run(main())
+
+
 def test_leave_update_and_room_removal():
     async def main():
         hub = Hub()

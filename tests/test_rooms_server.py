@@ -123,6 +123,68 @@ def test_room_relays_voice_and_face_presence_mute_and_a_slow_receiver_never_stal
     run(main(), timeout=90)
 
 
+def test_relayed_audio_carries_its_place_in_the_fap_time_base_and_participants_their_latency(server):
+    """ParticipantAudio.first_sample counts the speaker's synthesised samples: contiguous for an unmuted speaker
+    whatever the chunk sizes, contiguous across a mute (sequence jumps, muted audio is not in the time base),
+    exact for a late joiner; Participant.algorithmic_latency_samples is the speaker's Ready latency."""
+    y = speech_samples()[:16000]
+    pcm = np.clip(np.rint(y * 32767), -32768, 32767).astype(np.int16)
+
+    def places(p: Participant, pid: int) -> list[tuple[int, int, int]]:
+        return [(m.participant_audio.audio.sequence, m.participant_audio.first_sample,
+                 len(m.participant_audio.audio.samples) // 2)
+                for m in p.of("participant_audio") if m.participant_audio.participant == pid]
+
+    async def main():
+        teacher = await Participant(server.ws, "class-sync", "Teacher", role=pb.ROLE_TEACHER).connect()
+        listener = await Participant(server.ws, "class-sync", "Listener").connect()
+        latency = teacher.ready.algorithmic_latency_samples
+        assert latency > 0
+        [seen] = listener.state.participants
+        assert seen.id == teacher.id and seen.algorithmic_latency_samples == latency
+        await eventually(lambda: teacher.presence(JOINED), what="teacher told of the listener")
+        assert teacher.presence(JOINED)[0].participant.algorithmic_latency_samples == \
+            listener.ready.algorithmic_latency_samples
+        sizes = [320, 160, 1000, 7, 4096, 513]
+        i = 0
+        for k in range(60):  # uneven chunks, unmuted
+            n = sizes[k % len(sizes)]
+            await teacher.send_audio(pcm[i % 8000:i % 8000 + n])
+            i += n
+        await eventually(lambda: len(places(listener, teacher.id)) == 60, what="60 chunks relayed")
+        got = places(listener, teacher.id)
+        assert [s for s, _, _ in got] == list(range(60))
+        assert got[0][1] == 0
+        assert all(b[1] == a[1] + a[2] for a, b in zip(got, got[1:])), got[:10]  # contiguous
+        pushed = got[-1][1] + got[-1][2]
+        assert pushed == i
+        # Mute: 5 chunks not relayed and not counted; after unmute first_sample continues where it stopped.
+        await teacher.send(pb.ClientMessage(mute=pb.Mute(muted=True)))
+        await eventually(lambda: any(p.participant.muted for p in listener.presence(UPDATED)), what="mute seen")
+        for _ in range(5):
+            await teacher.send_audio(pcm[:320])
+        await teacher.send(pb.ClientMessage(mute=pb.Mute(muted=False)))
+        await teacher.send_audio(pcm[:320])
+        await eventually(lambda: len(places(listener, teacher.id)) == 61, what="audio after unmute")
+        assert places(listener, teacher.id)[-1][:2] == (65, pushed)
+        pushed += 320
+        # A late joiner learns the latency from RoomState and the exact place of the first chunk it gets.
+        late = await Participant(server.ws, "class-sync", "Late").connect()
+        assert [p.algorithmic_latency_samples for p in late.state.participants] == [latency, latency]
+        await teacher.send_audio(pcm[:640])
+        await eventually(lambda: places(late, teacher.id), what="late joiner gets audio")
+        assert places(late, teacher.id)[0] == (66, pushed, 640)
+        pushed += 640
+        # FAP frames are on the same time base: none depicts a sample beyond what was pushed.
+        await eventually(lambda: len(listener.fap_values(teacher.id)) > 0, what="frames")
+        fmt = listener.streams[teacher.id]
+        last = max(first + len(values) - 1 for first, values in listener.frames[teacher.id])
+        assert last * fmt.frame_period_samples + latency <= pushed + fmt.frame_period_samples, (last, pushed)
+        for p in (teacher, listener, late):
+            await p.close()
+    run(main(), timeout=60)
+
+
 @pytest.mark.parametrize("case", ["room_mismatch", "audio_before_join", "no_hello", "bad_url_room",
                                   "second_join", "room_full"])
 def test_classroom_protocol_errors(server, case):

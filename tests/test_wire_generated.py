@@ -49,3 +49,23 @@ def test_schema_cases_and_error_codes_match_python_enums() -> None:
     assert client == {"hello": 1, "audio": 2, "end": 3, "join": 4, "leave": 5, "mute": 6}
     assert server == {"ready": 1, "faps": 2, "error": 3, "end": 4, "room_state": 5, "presence": 6,
                       "participant_audio": 7, "participant_faps": 8}
+
+
+def test_room_field_tags_are_pinned() -> None:
+    """Fields added for exact relayed A/V sync: numbers are forever (first_sample is per audio message, so a
+    one-byte tag; the participant's latency is low-rate, so >= 16), and older vectors decode with 0 = unknown."""
+    from mouthpiece.wire import stream_pb2 as pb
+
+    audio = {f.name: (f.number, f.type) for f in pb.ParticipantAudio.DESCRIPTOR.fields}
+    assert audio == {"participant": (1, 13), "audio": (2, 11), "first_sample": (3, 4)}  # uint32, message, uint64
+    part = {f.name: f.number for f in pb.Participant.DESCRIPTOR.fields}
+    assert part["algorithmic_latency_samples"] == 16
+    assert pb.Participant.DESCRIPTOR.fields_by_name["algorithmic_latency_samples"].type == 13  # uint32
+    assert max(n for k, n in part.items() if k != "algorithmic_latency_samples") == 9
+    vectors = REPO / "proto" / "vectors"
+    old = pb.ServerMessage.FromString((vectors / "server_participant_audio.bin").read_bytes())
+    assert old.participant_audio.first_sample == 0 and old.participant_audio.audio.sequence == 42
+    new = pb.ServerMessage.FromString((vectors / "server_participant_audio_first_sample.bin").read_bytes())
+    assert new.participant_audio.first_sample == (1 << 33) + 6880
+    room = pb.ServerMessage.FromString((vectors / "server_room_state_latency.bin").read_bytes()).room_state
+    assert [p.algorithmic_latency_samples for p in room.participants] == [1600, 2720]

@@ -142,6 +142,24 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
              wrap=lambda f: pb.ServerMessage(participant_faps=pb.ParticipantFaps(participant=1, faps=f)))
     add_faps("server_participant_faps_delta", fmt25, q[4:7], 504, q[3],
              wrap=lambda f: pb.ServerMessage(participant_faps=pb.ParticipantFaps(participant=1, faps=f)))
+    # ParticipantAudio.first_sample (tag 3) and Participant.algorithmic_latency_samples (tag 16), added
+    # compatibly: the vectors above stay byte-identical, these carry the new fields.
+    add("server_participant_audio_first_sample", pb.ServerMessage(participant_audio=pb.ParticipantAudio(
+        participant=1, audio=pb.AudioChunk(sequence=43, samples=codec.pack_pcm16(tone)),
+        first_sample=(1 << 33) + 6880)), pcm16=tone.tolist())
+    add("server_participant_audio_after_mute", pb.ServerMessage(participant_audio=pb.ParticipantAudio(
+        participant=7, audio=pb.AudioChunk(sequence=900, samples=codec.pack_pcm16(tone)), first_sample=160)),
+        pcm16=tone.tolist())
+    lat_teacher = pb.Participant()
+    lat_teacher.CopyFrom(teacher)
+    lat_teacher.algorithmic_latency_samples = 1600
+    lat_student = pb.Participant()
+    lat_student.CopyFrom(student)
+    lat_student.algorithmic_latency_samples = 2720
+    add("server_room_state_latency", pb.ServerMessage(room_state=pb.RoomState(
+        room="physics-101", participant_id=8, participants=[lat_teacher, lat_student])))
+    add("server_presence_joined_latency", pb.ServerMessage(presence=pb.Presence(
+        event=pb.Presence.EVENT_JOINED, participant=lat_student)))
 
     # ── invalid: a decoder must raise the named error ──
     E = codec.ErrorCode

@@ -66,11 +66,13 @@ class ParticipantInfo:
     muted: bool = False
     speaking: bool = False
     node: str = ""
+    latency_samples: int = 0  # their StreamSession's algorithmic latency at the model rate (0 = unknown)
 
     def to_pb(self) -> pb.Participant:
         msg = pb.Participant(id=self.id, display_name=self.display_name, role=self.role, muted=self.muted,
                              speaking=self.speaking, model_id=self.model_id,
-                             audio_sample_rate=self.audio_sample_rate, audio_encoding=pb.SAMPLE_ENCODING_PCM16LE)
+                             audio_sample_rate=self.audio_sample_rate, audio_encoding=pb.SAMPLE_ENCODING_PCM16LE,
+                             algorithmic_latency_samples=self.latency_samples)
         if self.faps is not None:
             msg.faps.CopyFrom(self.faps)
         return msg
@@ -81,7 +83,8 @@ class ParticipantInfo:
         faps.CopyFrom(msg.faps)
         return cls(id=msg.id, display_name=msg.display_name, role=msg.role, model_id=msg.model_id,
                    audio_sample_rate=msg.audio_sample_rate, faps=faps if msg.HasField("faps") else None,
-                   muted=msg.muted, speaking=msg.speaking, node=node)
+                   muted=msg.muted, speaking=msg.speaking, node=node,
+                   latency_samples=msg.algorithmic_latency_samples)
 
 
 def presence_bytes(event: int, info: ParticipantInfo) -> bytes:

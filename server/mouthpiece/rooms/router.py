@@ -17,7 +17,10 @@ messages (counted), a dead or stalled one is removed and the others get ``Presen
 
 While muted, the participant's audio is neither relayed nor synthesised, so the relayed audio and the FAP
 time base stay aligned (frame n depicts relayed sample n × frame_period_samples); relayed AudioChunk
-sequence numbers then jump. After Join there is no idle timeout (a listener sends nothing); dead peers are
+sequence numbers then jump. Every ``ParticipantAudio`` carries ``first_sample``: the number of the speaker's
+samples pushed into their StreamSession before this chunk, i.e. the chunk's exact place in the FAP time base
+(contiguous across a mute, since muted audio is not counted; a receiver that sees it jump lost chunks in its
+queue). ``Participant.algorithmic_latency_samples`` is the speaker's ``StreamSession.latency_samples``. After Join there is no idle timeout (a listener sends nothing); dead peers are
 found by WebSocket pings and by the send stall timeout.
 
 ``build_rooms_router(settings)`` returns the router with its lifespan (hub + backend + cluster); the app
@@ -114,6 +117,7 @@ class ClassroomConnection:
         self.member: Member | None = None
         self.vad = VoiceActivity()
         self.expected_seq = 0
+        self.samples_pushed = 0  # samples fed to self.session: the FAP time base, and ParticipantAudio.first_sample
         self.sender: asyncio.Task | None = None
         self.runner: asyncio.Task | None = None
         self.dead = False
@@ -194,7 +198,8 @@ class ClassroomConnection:
             raise WireError(ErrorCode.BAD_MESSAGE, f"Join.room {join.room!r} differs from the room in the URL "
                                                    f"{self.room!r}")
         info = ParticipantInfo(id=0, display_name=join.display_name, role=join.role, model_id=self.model_id,
-                               audio_sample_rate=self.sample_rate, faps=self.fmt.to_pb())
+                               audio_sample_rate=self.sample_rate, faps=self.fmt.to_pb(),
+                               latency_samples=int(self.session.latency_samples))
         try:
             self.member = await self.cluster.join(self.room, info)
         except RoomFullError as exc:
@@ -215,8 +220,10 @@ class ClassroomConnection:
         change = self.vad.push(samples, self.sample_rate)
         if change is not None:
             self.cluster.update(member, speaking=change)
+        first_sample = self.samples_pushed
         self.cluster.relay(member, codec.encode_message(pb.ServerMessage(
-            participant_audio=pb.ParticipantAudio(participant=member.id, audio=chunk))))
+            participant_audio=pb.ParticipantAudio(participant=member.id, audio=chunk, first_sample=first_sample))))
+        self.samples_pushed += len(samples)
         self.emit(self.session.push(samples))
 
     def emit(self, block) -> None:

@@ -220,7 +220,7 @@ class Error(_message.Message):
     def __init__(self, code: _Optional[_Union[ErrorCode, str]] = ..., message: _Optional[str] = ...) -> None: ...
 
 class Participant(_message.Message):
-    __slots__ = ("id", "display_name", "role", "muted", "speaking", "model_id", "audio_sample_rate", "audio_encoding", "faps")
+    __slots__ = ("id", "display_name", "role", "muted", "speaking", "model_id", "audio_sample_rate", "audio_encoding", "faps", "algorithmic_latency_samples")
     ID_FIELD_NUMBER: _ClassVar[int]
     DISPLAY_NAME_FIELD_NUMBER: _ClassVar[int]
     ROLE_FIELD_NUMBER: _ClassVar[int]
@@ -230,6 +230,7 @@ class Participant(_message.Message):
     AUDIO_SAMPLE_RATE_FIELD_NUMBER: _ClassVar[int]
     AUDIO_ENCODING_FIELD_NUMBER: _ClassVar[int]
     FAPS_FIELD_NUMBER: _ClassVar[int]
+    ALGORITHMIC_LATENCY_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     id: int
     display_name: str
     role: Role
@@ -239,7 +240,8 @@ class Participant(_message.Message):
     audio_sample_rate: int
     audio_encoding: SampleEncoding
     faps: FapStream
-    def __init__(self, id: _Optional[int] = ..., display_name: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ..., muted: _Optional[bool] = ..., speaking: _Optional[bool] = ..., model_id: _Optional[str] = ..., audio_sample_rate: _Optional[int] = ..., audio_encoding: _Optional[_Union[SampleEncoding, str]] = ..., faps: _Optional[_Union[FapStream, _Mapping]] = ...) -> None: ...
+    algorithmic_latency_samples: int
+    def __init__(self, id: _Optional[int] = ..., display_name: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ..., muted: _Optional[bool] = ..., speaking: _Optional[bool] = ..., model_id: _Optional[str] = ..., audio_sample_rate: _Optional[int] = ..., audio_encoding: _Optional[_Union[SampleEncoding, str]] = ..., faps: _Optional[_Union[FapStream, _Mapping]] = ..., algorithmic_latency_samples: _Optional[int] = ...) -> None: ...
 
 class RoomState(_message.Message):
     __slots__ = ("room", "participant_id", "participants")
@@ -270,12 +272,14 @@ class Presence(_message.Message):
     def __init__(self, event: _Optional[_Union[Presence.Event, str]] = ..., participant: _Optional[_Union[Participant, _Mapping]] = ...) -> None: ...
 
 class ParticipantAudio(_message.Message):
-    __slots__ = ("participant", "audio")
+    __slots__ = ("participant", "audio", "first_sample")
     PARTICIPANT_FIELD_NUMBER: _ClassVar[int]
     AUDIO_FIELD_NUMBER: _ClassVar[int]
+    FIRST_SAMPLE_FIELD_NUMBER: _ClassVar[int]
     participant: int
     audio: AudioChunk
-    def __init__(self, participant: _Optional[int] = ..., audio: _Optional[_Union[AudioChunk, _Mapping]] = ...) -> None: ...
+    first_sample: int
+    def __init__(self, participant: _Optional[int] = ..., audio: _Optional[_Union[AudioChunk, _Mapping]] = ..., first_sample: _Optional[int] = ...) -> None: ...
 
 class ParticipantFaps(_message.Message):
     __slots__ = ("participant", "faps")
