@@ -45,7 +45,8 @@ def speakers(tmp_path_factory):
 
 def test_cross_validation_scores_every_system(speakers):
     config = ExperimentConfig(n_states=6, n_iter=10, folds=3)
-    res = cross_validate(speakers["alice"], config, ("hmm", "neutral", "gmm"))
+    res = cross_validate(speakers["alice"], config, ("hmm", "hmm-posterior", "neutral", "gmm"))
+    assert res["hmm-posterior"]["frames"] == res["hmm"]["frames"]
     assert res["hmm"]["frames"] == sum(len(o) for o in speakers["alice"])
     assert res["neutral"]["r"] == 0.0 and res["neutral"]["nmse"] >= 1.0
     assert res["hmm"]["nmse"] < res["neutral"]["nmse"]
@@ -66,5 +67,5 @@ def test_markdown_report_renders():
         "decoder": {"viterbi": row}, "features": {"paper": row}, "learning_curve": {"1.0": {"train_minutes": 1, "nmse": 0.3, "r": 0.8}},
     }
     text = render_markdown(results)
-    assert "HMM NMSE is 40 % lower than the GMM baseline's." in text
-    assert "| hmm | 0.100 | 0.300 | 0.800 |" in text
+    assert "HMM (Viterbi decoding) NMSE is 40 % lower than the GMM baseline's." in text
+    assert "| hmm, Viterbi (paper) | 0.100 | 0.300 | 0.800 |" in text

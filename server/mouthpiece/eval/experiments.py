@@ -3,7 +3,8 @@
 Every experiment trains on some utterances and scores on others it never saw:
 
 - ``held_out``: per speaker, k-fold over that speaker's segments (speaker-dependent, Table 3),
-  the HMM next to the neutral / ridge / GMM baselines (smoothed with the same Gaussian, so
+  the HMM (paper's Viterbi decoding, and the product's posterior decoding) next to the neutral /
+  ridge / GMM baselines (smoothed with the same Gaussian, so
   that the comparison is of the mappings alone);
 - ``cross_speaker``: train on one speaker, test on another (Table 4);
 - ``states``: number of states 4..64 (Table 8);
@@ -88,11 +89,14 @@ def folds_of(items: Sequence[Observations], k: int) -> list[tuple[list[Observati
     return out
 
 
-def _hmm_predict(train, test, config: ExperimentConfig):
+def _hmm_predict(train, test, config: ExperimentConfig, methods: Sequence[str] | None = None):
+    """Predictions of one HMM trained on ``train``; one list per decoder method (default: the config's)."""
     n_audio = train[0].audio.shape[1]
     model = fit_hmm(train, config.train_options())
     avmap = model.split(n_audio)
-    return [synthesize_visual(avmap, o.audio, config.synthesis()) for o in test]
+    if methods is None:
+        return [synthesize_visual(avmap, o.audio, config.synthesis()) for o in test]
+    return {m: [synthesize_visual(avmap, o.audio, replace(config, method=m).synthesis()) for o in test] for m in methods}
 
 
 def _baseline_predict(name: str, train, test, sigma_frames: float):
@@ -120,10 +124,13 @@ def cross_validate(
 ) -> dict:
     """Pooled held-out metrics of each system over the k folds of ``segments``."""
     truths, preds = [], defaultdict(list)
+    hmm_methods = {"hmm": config.method, "hmm-posterior": "posterior"}
     for train, test in folds_of(segments, config.folds):
         truths += [o.visual for o in test]
+        wanted = sorted({hmm_methods[s] for s in systems if s in hmm_methods})
+        hmm = _hmm_predict(train, test, config, wanted) if wanted else {}
         for system in systems:
-            predicted = _hmm_predict(train, test, config) if system == "hmm" else _baseline_predict(system, train, test, config.sigma_frames)
+            predicted = hmm[hmm_methods[system]] if system in hmm_methods else _baseline_predict(system, train, test, config.sigma_frames)
             preds[system] += predicted
     fap_ids = segments[0].fap_ids
     out = {s: _summary(pooled(truths, preds[s], fap_ids)) for s in systems}
@@ -142,9 +149,10 @@ def run_held_out(speakers: dict[str, list[Observations]], config: ExperimentConf
             log(f"held-out: speaker {speaker} skipped (one segment)")
             continue
         t0 = time.perf_counter()
-        results[speaker] = cross_validate(segs, config, ("hmm", "neutral", "ridge", "gmm"))
+        results[speaker] = cross_validate(segs, config, ("hmm", "hmm-posterior", "neutral", "ridge", "gmm"))
         results[speaker]["minutes"] = round(sum(len(o) for o in segs) / config.frame_rate / 60.0, 2)
-        log(f"held-out {speaker}: hmm NMSE {results[speaker]['hmm']['nmse']:.3f} r {results[speaker]['hmm']['r']:.3f} "
+        log(f"held-out {speaker}: hmm NMSE {results[speaker]['hmm']['nmse']:.3f} r {results[speaker]['hmm']['r']:.3f}, "
+            f"posterior NMSE {results[speaker]['hmm-posterior']['nmse']:.3f} "
             f"({time.perf_counter() - t0:.1f} s)")
     return results
 

@@ -142,10 +142,13 @@ def render_markdown(results: dict) -> str:
     lines += ["", "## Held-out, speaker-dependent (paper Table 3), against the baselines", ""]
     for speaker, res in results["held_out"].items():
         lines += [f"### {speaker} ({res['minutes']} min)", "", "| system | paper MSE | NMSE | r |", "|---|---|---|---|"]
-        lines += [_row(sys, res[sys]) for sys in ("hmm", "gmm", "ridge", "neutral")]
-        gain = 100 * (1 - res["hmm"]["nmse"] / res["gmm"]["nmse"])
-        lines += ["", f"HMM NMSE is {gain:.0f} % lower than the GMM baseline's." if gain >= 0 else
-                  f"HMM NMSE is {-gain:.0f} % higher than the GMM baseline's.", ""]
+        names = {"hmm": "hmm, Viterbi (paper)", "hmm-posterior": "hmm, posterior (product)"}
+        lines += [_row(names.get(sys, sys), res[sys]) for sys in ("hmm", "hmm-posterior", "gmm", "ridge", "neutral") if sys in res]
+        best = "hmm-posterior" if "hmm-posterior" in res else "hmm"
+        gain = 100 * (1 - res[best]["nmse"] / res["gmm"]["nmse"])
+        label = {"hmm": "Viterbi", "hmm-posterior": "posterior"}[best]
+        lines += ["", f"HMM ({label} decoding) NMSE is {gain:.0f} % lower than the GMM baseline's." if gain >= 0 else
+                  f"HMM ({label} decoding) NMSE is {-gain:.0f} % higher than the GMM baseline's.", ""]
     lines += ["## Cross-speaker (paper Table 4): NMSE, train speaker (rows) x test speaker (columns)", ""]
     matrix = results["cross_speaker"]
     names = list(matrix)
