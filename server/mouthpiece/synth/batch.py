@@ -1,0 +1,452 @@
+"""`StreamBatch`: many live streams of one model processed together, once per tick.
+
+A :class:`~mouthpiece.synth.stream.StreamSession` costs a few dozen small numpy / numba calls per
+push whatever the chunk, so per-stream call overhead caps a core at ~100 streams.  A batch keeps
+every stream's carried state in stacked arrays (one row per stream) and does the work of one tick
+for all streams at once::
+
+    push(id, samples)   copy into the stream's sample ring (cheap, no computation)
+    tick()              all newly final STFT frames of all streams -> one (K, n_fft) matrix
+                        -> one windowed rfft + mel + log + DCT -> one log-density call (K frames)
+                        -> conditional means of every state for every frame (one product)
+                        -> decoder steps vectorised across streams (one step per frame index)
+                        -> bounded Gaussian FIR + decimation over every stream's carried window
+
+Per-tick cost is a fixed number of array calls plus per-frame arithmetic; per stream only the
+output ``FapBlock`` is built.  The output of each stream equals a ``StreamSession(backend="numpy")``
+with the same options to round-off (BLAS products instead of row-wise einsums; Viterbi states are
+identical because the recursion uses the same additions and first-maximiser rule).
+
+Limits: input at the model's sample rate (no resampling), static features only (``deltas == 0``),
+and at most ``max_pending_samples`` pushed per stream between two ticks (push refuses more: the
+buffers are bounded).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from ..features.onnx_graph import band_kernel, cepstral_kernel, padded_window
+from ..features.reference import as_mono_float
+from ..hmm import kernels
+from .model import SynthesisModel
+from .smoothing import decimation_factor, output_kernel
+from .stream import FapBlock
+
+__all__ = ["StreamBatch"]
+
+
+class StreamBatch:
+    """Streaming synthesis for many streams of one model, processed together per :meth:`tick`.
+
+    Parameters
+    ----------
+    model : SynthesisModel or a loaded bundle
+    lag_frames, method, sigma_frames, output_rate : as :class:`StreamSession` (defaults: the model's)
+    backend : "numpy" (one BLAS pass per tick) or "onnx" (the model's frames graph, one run per tick)
+    max_pending_samples : samples one stream may push between two ticks (bounded buffers)
+    capacity : initial number of stream slots (grows by doubling)
+    """
+
+    def __init__(
+        self,
+        model,
+        *,
+        lag_frames: int | None = None,
+        method: str | None = None,
+        sigma_frames: float | None = None,
+        output_rate: float | None = None,
+        backend: str = "numpy",
+        max_pending_samples: int = 16000,
+        capacity: int = 16,
+    ):
+        if not isinstance(model, SynthesisModel):
+            model = SynthesisModel.from_bundle(model)
+        self.model = model
+        config = model.feature_config
+        if config.deltas:
+            raise InputError(f"StreamBatch supports static features only (deltas=0), got deltas={config.deltas}")
+        self.method = method or model.defaults.method
+        if self.method not in ("viterbi", "posterior"):
+            raise InputError(f"decoder method must be 'viterbi' or 'posterior', got {self.method!r}")
+        self.lag_frames = model.lag_frames if lag_frames is None else int(lag_frames)
+        if self.lag_frames < 0:
+            raise InputError(f"lag_frames must be >= 0, got {self.lag_frames}")
+        self.sigma_frames = model.defaults.sigma_frames if sigma_frames is None else float(sigma_frames)
+        self.output_rate = config.frame_rate if output_rate is None else float(output_rate)
+        self._step = decimation_factor(config.frame_rate, self.output_rate)
+        self._kernel = output_kernel(self.sigma_frames, self._step)
+        self._radius = len(self._kernel) // 2
+        if backend == "numpy":
+            self._static = self._numpy_static
+        elif backend == "onnx":
+            self._static = model.feature_backend("onnx")
+        else:
+            raise InputError(f"feature backend must be 'onnx' or 'numpy', got {backend!r}")
+        self.backend = backend
+        if int(max_pending_samples) < config.hop_length:
+            raise InputError(f"max_pending_samples must be >= hop_length={config.hop_length}, got {max_pending_samples}")
+        self.max_pending_samples = int(max_pending_samples)
+
+        # Model constants.
+        self._hop, self._n_fft, self._pad = config.hop_length, config.n_fft, config.n_fft // 2
+        self._window = padded_window(config)
+        self._bands = np.ascontiguousarray(band_kernel(config))
+        self._cepstra = np.ascontiguousarray(cepstral_kernel(config))
+        self._floor = 10.0 ** (config.db_floor / 10.0)
+        self._log_pi = np.asarray(model.log_startprob, dtype=np.float64)
+        self._log_A = np.ascontiguousarray(model.log_transmat, dtype=np.float64)
+        self._A = np.exp(self._log_A)
+        self._A_T = np.ascontiguousarray(self._A.T)
+        gains, offsets = model.avmap.gains_, model.avmap.offsets_
+        N, M, nv, na = gains.shape
+        self._N, self._M, self._nv = N, M, nv
+        self._gains_T = np.ascontiguousarray(gains.reshape(N * M * nv, na).T)  # (na, N*M*nv)
+        self._offsets = offsets.reshape(N * M * nv).astype(np.float64)
+
+        # Ring sizes: samples (power of two), decoder window (L + 1), visual frames for the FIR.
+        self._C = 1 << int(np.ceil(np.log2(self.max_pending_samples + self._n_fft + 1)))
+        self._R = self.lag_frames + 1
+        self._Rv = 2 * self._radius + self.lag_frames + self._C // self._hop + 8
+        self._arange_fft = np.arange(self._n_fft)
+        self._arange_fir = np.arange(-self._radius, self._radius + 1)
+
+        self._ids: dict[int, int] = {}  # stream id -> slot
+        self._slot_ids = np.full(0, -1, dtype=np.int64)
+        self._free: list[int] = []
+        self._next_id = 0
+        self._active = np.empty(0, dtype=np.int64)
+        self._cap = 0
+        self._grow(max(1, int(capacity)))
+
+    # -- properties ---------------------------------------------------------------------------
+    @property
+    def fap_ids(self) -> tuple[int, ...]:
+        return self.model.fap_ids
+
+    @property
+    def latency_samples(self) -> int:
+        """Algorithmic latency at the model rate (same as :attr:`StreamSession.latency_samples`)."""
+        config = self.model.feature_config
+        return config.lookahead_samples + (self.lag_frames + self._radius) * config.hop_length
+
+    @property
+    def latency_ms(self) -> float:
+        return 1000.0 * self.latency_samples / self.model.feature_config.sr
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    @property
+    def stream_ids(self) -> list[int]:
+        return list(self._ids)
+
+    # -- stream management ----------------------------------------------------------------------
+    def add(self) -> int:
+        """A new stream; returns its id."""
+        if not self._free:
+            self._grow(2 * self._cap)
+        slot = self._free.pop()
+        sid = self._next_id
+        self._next_id += 1
+        self._reset_slot(slot)
+        self._ids[sid] = slot
+        self._slot_ids[slot] = sid
+        self._active = np.array(sorted(self._ids.values()), dtype=np.int64)
+        return sid
+
+    def remove(self, stream_id: int) -> None:
+        """Drop a stream without producing its remaining frames (see :meth:`flush`)."""
+        slot = self._slot(stream_id)
+        del self._ids[stream_id]
+        self._slot_ids[slot] = -1
+        self._free.append(slot)
+        self._active = np.array(sorted(self._ids.values()), dtype=np.int64)
+
+    def push(self, stream_id: int, samples: np.ndarray) -> None:
+        """Buffer audio (int16 or float, at the model rate) for the next :meth:`tick`."""
+        slot = self._slot(stream_id)
+        y = np.asarray(samples)
+        if y.size == 0:
+            return
+        y = as_mono_float(y)
+        self._write(slot, y, stream_id)
+        self._received[slot] += y.size
+
+    def tick(self) -> dict[int, FapBlock]:
+        """Process every stream's newly final frames; returns a block per stream (possibly empty)."""
+        if not len(self._active):
+            return {}
+        return self._process(self._active, final=False)
+
+    def flush(self, stream_id: int) -> FapBlock:
+        """End a stream: every remaining frame (including audio pushed since the last tick); the
+        stream is then removed."""
+        slot = self._slot(stream_id)
+        if self._received[slot] > 0:
+            self._write(slot, np.zeros(self._pad, dtype=np.float32), stream_id)
+        block = self._process(np.array([slot], dtype=np.int64), final=True)[stream_id]
+        self.remove(stream_id)
+        return block
+
+    # -- internals: state -----------------------------------------------------------------------
+    def _slot(self, stream_id) -> int:
+        try:
+            return self._ids[stream_id]
+        except (KeyError, TypeError):
+            raise InputError(f"unknown or ended stream id {stream_id!r}") from None
+
+    def _grow(self, cap: int) -> None:
+        """(Re)allocate the per-slot arrays for ``cap`` slots, keeping the existing rows."""
+        N, nv, R = self._N, self._nv, self._R
+        shapes = {
+            "_ring": ((self._C,), np.float32),
+            "_written": ((), np.int64),  # padded samples in the ring (starts at n_fft // 2 zeros)
+            "_received": ((), np.int64),
+            "_n_frames": ((), np.int64),  # feature frames computed (= decoded frames fed)
+            "_delta": ((N,), np.float64),  # Viterbi scores or forward filter of the newest frame
+            "_psi": ((R, N), np.intp),
+            "_alpha": ((R, N), np.float64),
+            "_log_b": ((R, N), np.float64),
+            "_means": ((R, N, nv), np.float64),  # E[v | a_t, state] of the pending frames
+            "_visual": ((self._Rv, nv), np.float64),
+            "_n_visual": ((), np.int64),
+            "_n_smoothed": ((), np.int64),  # feature index of the next frame to smooth
+        }
+        old = self._cap
+        for name, (shape, dtype) in shapes.items():
+            if self.method == "viterbi" and name in ("_alpha", "_log_b"):
+                shape = (1, N)
+            if self.method == "posterior" and name == "_psi":
+                shape = (1, N)
+            new = np.zeros((cap, *shape), dtype=dtype)
+            if old:
+                new[:old] = getattr(self, name)
+            setattr(self, name, new)
+        ids = np.full(cap, -1, dtype=np.int64)
+        ids[:old] = self._slot_ids
+        self._slot_ids = ids
+        self._free.extend(range(cap - 1, old - 1, -1))
+        self._cap = cap
+
+    def _reset_slot(self, slot: int) -> None:
+        self._ring[slot] = 0.0
+        self._written[slot] = self._pad
+        self._received[slot] = 0
+        self._n_frames[slot] = 0
+        self._n_visual[slot] = 0
+        self._n_smoothed[slot] = 0
+        self._delta[slot] = 0.0
+
+    def _write(self, slot: int, y: np.ndarray, stream_id: int) -> None:
+        w = int(self._written[slot])
+        pending = w + y.size - int(self._n_frames[slot]) * self._hop
+        if pending > self._C:
+            raise InputError(
+                f"stream {stream_id}: pushing {y.size} samples would buffer {pending}, more than the ring "
+                f"holds ({self._C}, max_pending_samples={self.max_pending_samples}); call tick() more often"
+            )
+        C = self._C
+        pos = w % C
+        first = min(y.size, C - pos)
+        self._ring[slot, pos : pos + first] = y[:first]
+        if first < y.size:
+            self._ring[slot, : y.size - first] = y[first:]
+        self._written[slot] = w + y.size
+
+    # -- internals: the tick ------------------------------------------------------------------
+    def _numpy_static(self, frames: np.ndarray) -> np.ndarray:
+        spectrum = np.fft.rfft(frames.astype(np.float64) * self._window, axis=1)
+        power = spectrum.real**2 + spectrum.imag**2
+        bands = power @ self._bands
+        np.maximum(bands, self._floor, out=bands)
+        log_bands = np.log10(bands)
+        log_bands *= 10.0
+        return log_bands @ self._cepstra
+
+    def _process(self, slots: np.ndarray, final: bool) -> dict[int, FapBlock]:
+        hop, n_fft = self._hop, self._n_fft
+        # 1. newly final STFT frames of every stream, stacked: rows grouped by stream in `slots` order
+        written = self._written[slots]
+        n_ready = np.where(written >= n_fft, 1 + (written - n_fft) // hop, 0)
+        first = self._n_frames[slots]
+        counts = np.maximum(n_ready - first, 0)
+        K = int(counts.sum())
+        if K:
+            row_slot = np.repeat(slots, counts)
+            row_start = np.cumsum(counts) - counts
+            t = np.repeat(first - row_start, counts) + np.arange(K)
+            index = (t * hop)[:, None] + self._arange_fft
+            index &= self._C - 1
+            frames = self._ring[row_slot[:, None], index]
+            audio = np.asarray(self._static(frames), dtype=np.float32).astype(np.float64)
+            self._n_frames[slots] = first + counts
+            # 2. one log-density call; conditional means of every state (and component) per frame
+            log_b, log_resp = self.model.audio_log_frame_prob(audio)
+            means = audio @ self._gains_T
+            means += self._offsets
+            if self._M == 1:
+                means = means.reshape(K, self._N, self._nv)
+            else:
+                means = np.einsum("knm,knmv->knv", np.exp(log_resp), means.reshape(K, self._N, self._M, self._nv))
+            # 3. decoder steps, one per frame index, across the streams that have that frame
+            self._decode(slots, counts, row_start, log_b, means)
+        if final:
+            for slot in slots:
+                self._decode_flush(int(slot))
+        return self._smooth(slots, final)
+
+    def _decode(self, slots, counts, row_start, log_b, means) -> None:
+        L, R = self.lag_frames, self._R
+        order = np.argsort(-counts, kind="stable")
+        s_sorted, c_sorted, r_sorted = slots[order], counts[order], row_start[order]
+        viterbi = self.method == "viterbi"
+        for j in range(int(c_sorted[0])):
+            m = int(np.count_nonzero(c_sorted > j))
+            P = s_sorted[:m]
+            rows = r_sorted[:m] + j
+            t = self._n_frames[P] - c_sorted[:m] + j  # frame index of this step per stream
+            pos = t % R
+            b = log_b[rows]
+            self._means[P, pos] = means[rows]
+            fresh = t == 0
+            if viterbi:
+                cand = self._delta[P][:, :, None] + self._log_A[None]
+                arg = cand.argmax(axis=1)
+                v = np.take_along_axis(cand, arg[:, None, :], axis=1)[:, 0] + b
+                if fresh.any():
+                    v[fresh] = self._log_pi + b[fresh]
+                    arg[fresh] = 0
+                v -= v.max(axis=1, keepdims=True)
+                self._delta[P] = v
+                self._psi[P, pos] = arg
+                done = t >= L
+                if not done.any():
+                    continue
+                Pc, tc = P[done], t[done]
+                s = v[done].argmax(axis=1)
+                for k in range(L):
+                    s = self._psi[Pc, (tc - k) % R, s]
+                visual = self._means[Pc, (tc - L) % R, s]
+            else:
+                a = self._delta[P]
+                top = a.max(axis=1, keepdims=True)
+                acc = np.exp(a - top) @ self._A
+                with np.errstate(divide="ignore"):
+                    v = np.log(acc) + top + b
+                if fresh.any():
+                    v[fresh] = self._log_pi + b[fresh]
+                vmax = v.max(axis=1, keepdims=True)
+                v -= np.log(np.exp(v - vmax).sum(axis=1, keepdims=True)) + vmax
+                self._delta[P] = v
+                self._alpha[P, pos] = v
+                self._log_b[P, pos] = b
+                done = t >= L
+                if not done.any():
+                    continue
+                Pc, tc = P[done], t[done]
+                log_beta = self._backward(Pc, tc)
+                g = self._alpha[Pc, (tc - L) % R] + log_beta
+                g = np.exp(g - g.max(axis=1, keepdims=True))
+                g /= g.sum(axis=1, keepdims=True)
+                visual = np.einsum("kn,knv->kv", g, self._means[Pc, (tc - L) % R])
+            self._push_visual(Pc, visual)
+
+    def _backward(self, Pc: np.ndarray, tc: np.ndarray) -> np.ndarray:
+        """Scaled backward messages over frames t-L+1 .. t of each stream (as kernels.backward_window)."""
+        L, R = self.lag_frames, self._R
+        beta = np.ones((len(Pc), self._N))
+        ok = np.ones(len(Pc), dtype=bool)
+        for k in range(L):
+            b = self._log_b[Pc, (tc - k) % R]
+            w = np.exp(b - b.max(axis=1, keepdims=True)) * beta
+            beta = w @ self._A_T
+            top = beta.max(axis=1, keepdims=True)
+            ok &= top[:, 0] > 0.0
+            top[top <= 0.0] = 1.0
+            beta /= top
+        with np.errstate(divide="ignore"):
+            log_beta = np.log(beta)
+        for i in np.flatnonzero(~ok):  # a message underflowed: the log-domain fallback
+            window = self._log_b[Pc[i], (tc[i] - L + 1 + np.arange(L)) % R]
+            log_beta[i] = kernels.backward_window(self._log_A, window)
+        return log_beta
+
+    def _decode_flush(self, slot: int) -> None:
+        """The remaining pending frames of one ending stream (as the decoders' flush)."""
+        L, R = self.lag_frames, self._R
+        n = int(self._n_frames[slot])
+        pending = min(n, L)
+        if pending == 0:
+            return
+        frames = np.arange(n - pending, n)
+        pos = frames % R
+        means = self._means[slot, pos]  # (pending, N, nv)
+        if self.method == "viterbi":
+            states = np.empty(pending, dtype=np.int64)
+            s = int(kernels._argmax_first(self._delta[slot]))
+            states[-1] = s
+            for k in range(pending - 1, 0, -1):
+                s = int(self._psi[slot, pos[k], s])
+                states[k - 1] = s
+            visual = means[np.arange(pending), states]
+        else:
+            gamma = np.empty((pending, self._N))
+            log_beta = np.zeros(self._N)
+            for k in range(pending - 1, -1, -1):
+                g = self._alpha[slot, pos[k]] + log_beta
+                g = np.exp(g - g.max())
+                gamma[k] = g / g.sum()
+                if k:
+                    v = self._log_A + (self._log_b[slot, pos[k]] + log_beta)[None, :]
+                    log_beta = kernels.log_normalize(v, axis=1)[1]
+                    log_beta -= log_beta.max()
+            visual = np.einsum("kn,knv->kv", gamma, means)
+        self._push_visual(np.full(pending, slot, dtype=np.int64), visual, unique=False)
+
+    def _push_visual(self, P: np.ndarray, visual: np.ndarray, unique: bool = True) -> None:
+        """Append one decided visual frame per entry of ``P`` (distinct slots unless ``unique`` is
+        False, then in frame order)."""
+        if unique:
+            n = self._n_visual[P]
+            self._visual[P, n % self._Rv] = visual
+            self._n_visual[P] = n + 1
+            return
+        for slot, row in zip(P, visual):
+            n = self._n_visual[slot]
+            self._visual[slot, n % self._Rv] = row
+            self._n_visual[slot] = n + 1
+
+    def _smooth(self, slots: np.ndarray, final: bool) -> dict[int, FapBlock]:
+        """Smoothed (and decimated) frames that are final, as one FapBlock per stream."""
+        r, step = self._radius, self._step
+        n_visual = self._n_visual[slots]
+        limit = n_visual if final else np.maximum(n_visual - r, 0)
+        done = self._n_smoothed[slots]
+        o_first = -(-done // step)
+        counts = np.maximum(-(-limit // step) - o_first, 0)
+        self._n_smoothed[slots] = np.maximum(done, limit)
+        K = int(counts.sum())
+        nv = self._nv
+        if K:
+            row_slot = np.repeat(slots, counts)
+            row_start = np.cumsum(counts) - counts
+            out_index = np.repeat(o_first - row_start, counts) + np.arange(K)
+            f = out_index * step
+            last = np.repeat(n_visual - 1, counts)
+            index = np.minimum(np.maximum(f[:, None] + self._arange_fir, 0), last[:, None]) % self._Rv
+            windows = self._visual[row_slot[:, None], index]  # (K, 2r + 1, nv)
+            values = np.einsum("kwv,w->kv", windows, self._kernel)
+            stamps = out_index * (self._hop * step)
+            split = np.cumsum(counts)[:-1]
+            values_by = np.split(values, split)
+            stamps_by = np.split(stamps, split)
+        else:
+            values_by = [np.empty((0, nv))] * len(slots)
+            stamps_by = [np.empty(0, dtype=np.int64)] * len(slots)
+        ids = self._slot_ids[slots].tolist()
+        return {
+            sid: FapBlock(first, stamp, value)
+            for sid, first, stamp, value in zip(ids, o_first.tolist(), stamps_by, values_by)
+        }
