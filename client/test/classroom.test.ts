@@ -24,6 +24,16 @@ describe('Roster', () => {
     expect([...r.members.keys()]).toEqual([2]);
   });
 
+  it('carries each participant\'s own algorithmic latency (s), kept when an update omits it', () => {
+    const r = new Roster();
+    const fs = { sampleRate: 16000, framePeriodSamples: 640, fapIds: [51], units: [1], quantSteps: [8] };
+    r.reset('x', 1, [part(2, 'Bea', { algorithmicLatencySamples: 2720, faps: fs }), part(4, 'Cy')]);
+    expect(r.members.get(2)?.latency).toBeCloseTo(0.17, 12);
+    expect(r.members.get(4)?.latency).toBe(0); // not told
+    r.apply(presence(PresenceEvent.UPDATED, part(2, 'Bea', { muted: true })));
+    expect(r.members.get(2)?.latency).toBeCloseTo(0.17, 12);
+  });
+
   it('a new RoomState (after a reconnect) reports who is gone', () => {
     const r = new Roster();
     r.reset('x', 1, [part(2, 'Bea'), part(4, 'Cy')]);

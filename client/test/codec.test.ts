@@ -121,3 +121,19 @@ describe('FAP coding', () => {
     expect(Array.from(b.values)).toEqual(want);
   });
 });
+
+describe('sync fields of relayed participants', () => {
+  it('ParticipantAudio.firstSample is an exact bigint (0 in vectors made before the field)', () => {
+    const m = decodeServerMessage(bytes('server_participant_audio_first_sample.bin')).message;
+    expect(m.case === 'participantAudio' && m.value.firstSample).toBe((1n << 33n) + 6880n);
+    const old = decodeServerMessage(bytes('server_participant_audio.bin')).message;
+    expect(old.case === 'participantAudio' && [old.value.firstSample, old.value.audio?.sequence]).toEqual([0n, 42]);
+  });
+
+  it('Participant.algorithmicLatencySamples in RoomState and Presence', () => {
+    const m = decodeServerMessage(bytes('server_room_state_latency.bin')).message;
+    expect(m.case === 'roomState' && m.value.participants.map((p) => p.algorithmicLatencySamples)).toEqual([1600, 2720]);
+    const j = decodeServerMessage(bytes('server_presence_joined_latency.bin')).message;
+    expect(j.case === 'presence' && j.value.participant?.algorithmicLatencySamples).toBe(2720);
+  });
+});

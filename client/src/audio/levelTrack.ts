@@ -22,6 +22,10 @@ export class LevelTrack {
 
   /** Skip `n` samples of stream time (audio not heard, e.g. muted); they read as silence. */
   skip(n: number): void {
+    if (n >= this.sumSq.length * this.binSamples) { // longer than the ring (e.g. a late joiner's start): O(1)
+      this.sumSq.fill(0); this.counts.fill(0); this.total += n;
+      return;
+    }
     for (let i = 0; i < n; i++) this.add(0);
   }
 

@@ -3,11 +3,14 @@
 // joiners) into a jitter buffer keyed by their audio time, and an adaptive playout delay that follows the
 // frames' headroom.
 //
-// Timeline: frame n depicts their relayed sample n × frame_period_samples, counted from the first sample of their
-// session. A receiver present from their first chunk (sequence 0) counts samples exactly. A late joiner cannot
-// know how many samples came before (ParticipantAudio carries no sample index): it waits for the first decoded
-// FAP message and places the next chunk at (last frame + ½) × period + latency — the server relays each chunk,
-// then the frames its synthesis finalised — which is right to within half a frame period.
+// Timeline: frame n depicts their sample n × frame_period_samples, counted in their FAP time base — the samples
+// the server synthesised for them. Every ParticipantAudio carries that index (first_sample), so each chunk is
+// played exactly at its place: from the first chunk a receiver gets (late joiners too), after chunks lost in a
+// drop-oldest queue (the gap is skipped by exactly the missing samples), and across a mute (muted audio is not
+// in the time base: first_sample continues, only the sequence jumps; the playout scheduler re-anchors after the
+// silence). The playout delay's floor is the speaker's own algorithmic latency (Participant.
+// algorithmic_latency_samples), since their frame for sample t exists only once their audio up to t + that
+// latency reached the server.
 import { StreamPlayer } from '../audio/streamPlayer';
 import { FapDecoder, type AudioChunk, type FapFrames, type FapStream } from './codec';
 import { DelayEstimator } from './delayEstimator';
@@ -20,16 +23,15 @@ export class RemoteStream {
   readonly delay: DelayEstimator;
   readonly fapIds: number[];
   frames = 0;
-  /** Audio chunks dropped before the timeline was known (late join). */
-  waited = 0;
-  /** Chunks missing from the sequence (lost in a drop-oldest queue); their time was skipped. */
+  /** Chunks that overlapped audio already scheduled (first_sample behind the timeline): not played. */
+  stale = 0;
+  /** Chunks missing before a jump of first_sample (lost in a drop-oldest queue); `lostSamples` were skipped. */
   lost = 0;
+  lostSamples = 0;
   lastHeadroom = NaN;
-  muted = false;
   private expected: number | null = null;
-  private aligned = false;
-  private meanChunk = 0;
 
+  /** `latency` = the speaker's algorithmic latency (s), the floor of the playout delay. */
   constructor(ctx: AudioContext, readonly faps: FapStream, audioRate: number, readonly latency: number, margin = 0.06) {
     this.decoder = new FapDecoder(faps);
     this.fapIds = [...faps.fapIds];
@@ -39,17 +41,21 @@ export class RemoteStream {
     this.player.onRewind = (t) => this.jitter.rewind(t);
   }
 
-  onAudio(chunk: AudioChunk): void {
+  /** One relayed chunk; `firstSample` = ParticipantAudio.first_sample (exact as a number up to 2^53 samples). */
+  onAudio(chunk: AudioChunk, firstSample: bigint | number): void {
     const n = chunk.samples.length >>> 1;
-    if (this.expected === null) this.aligned = chunk.sequence === 0;
-    else if (chunk.sequence > this.expected && !this.muted && this.aligned) {
-      const missing = chunk.sequence - this.expected;
-      this.lost += missing;
-      this.player.skip(Math.round(missing * (this.meanChunk || n)));
+    if (n === 0) return;
+    const first = Number(firstSample);
+    const gap = first - this.player.samples;
+    if (gap < 0) { this.stale++; return; } // would overlap what is scheduled (never sent by a correct server)
+    if (gap > 0) {
+      if (this.expected !== null) { // not the first chunk: relayed chunks were lost
+        this.lost += Math.max(1, chunk.sequence - this.expected);
+        this.lostSamples += gap;
+      }
+      this.player.skip(gap); // a late joiner starts at its first chunk's place
     }
     this.expected = chunk.sequence + 1;
-    this.meanChunk = this.meanChunk ? this.meanChunk + 0.1 * (n - this.meanChunk) : n;
-    if (!this.aligned) { this.waited++; return; }
     this.player.play(chunk.samples);
   }
 
@@ -57,11 +63,6 @@ export class RemoteStream {
     const got = this.decoder.push(msg);
     if (!got) return;
     const nf = this.decoder.nFaps, count = got.values.length / nf, rate = this.faps.sampleRate;
-    if (!this.aligned) {
-      const last = got.firstFrame + count - 1;
-      this.player.samples = Math.round((last + 0.5) * this.faps.framePeriodSamples + this.latency * rate);
-      this.aligned = true;
-    }
     const audible = this.player.now();
     for (let i = 0; i < count; i++) {
       const t = this.decoder.frameSample(got.firstFrame + i) / rate;

@@ -23,7 +23,8 @@ export interface RoomClientOptions {
   onState?: (state: SocketState | 'joined') => void;
   onReady?: (info: { modelId: string; modelName: string; fapStream: FapStream; latency: number; sampleRate: number }) => void;
   onRoster?: (changes: RosterChange[], roster: Roster) => void;
-  onAudio?: (participant: number, chunk: AudioChunk) => void;
+  /** Another participant's chunk; `firstSample` = its place in their FAP time base (ParticipantAudio.first_sample). */
+  onAudio?: (participant: number, chunk: AudioChunk, firstSample: bigint) => void;
   onFaps?: (participant: number, faps: FapFrames) => void;
   /** FAP frames of my own face; `streamStart` = my timeline sample where this connection's stream began. */
   onOwnFaps?: (faps: FapFrames, streamStart: number) => void;
@@ -36,7 +37,7 @@ export class RoomClient {
   readonly uplink: AudioUplink;
   muted = false;
   bytesIn = 0;
-  /** Server's algorithmic latency for my model (s); the best estimate for others on the same model. */
+  /** Server's algorithmic latency for my model (s); for others only a fallback (Participant carries theirs). */
   latency = 0.1;
   private joined = false;
   private streamStart = 0;
@@ -120,7 +121,7 @@ export class RoomClient {
         break;
       }
       case 'participantAudio':
-        if (m.value.audio) this.opts.onAudio?.(m.value.participant, m.value.audio);
+        if (m.value.audio) this.opts.onAudio?.(m.value.participant, m.value.audio, m.value.firstSample);
         break;
       case 'participantFaps':
         if (m.value.faps) this.opts.onFaps?.(m.value.participant, m.value.faps);

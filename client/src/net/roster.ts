@@ -11,6 +11,8 @@ export interface Member {
   modelId: string;
   audioRate: number;
   faps: FapStream | undefined;
+  /** Their model's algorithmic latency (s): the floor of their playout delay; 0 = not told (older server). */
+  latency: number;
 }
 
 export type RosterChange = { kind: 'joined' | 'updated' | 'left'; member: Member };
@@ -19,6 +21,7 @@ export function memberOf(p: Participant): Member {
   return {
     id: p.id, name: p.displayName, role: p.role === Role.TEACHER ? 'teacher' : 'student', muted: p.muted,
     speaking: p.speaking, modelId: p.modelId, audioRate: p.audioSampleRate, faps: p.faps,
+    latency: p.algorithmicLatencySamples / (p.faps?.sampleRate || p.audioSampleRate || 1),
   };
 }
 
@@ -58,7 +61,7 @@ export class Roster {
   private upsert(m: Member): RosterChange {
     const known = this.members.get(m.id);
     if (known) {
-      Object.assign(known, { ...m, faps: m.faps ?? known.faps, audioRate: m.audioRate || known.audioRate });
+      Object.assign(known, { ...m, faps: m.faps ?? known.faps, audioRate: m.audioRate || known.audioRate, latency: m.latency || known.latency });
       return { kind: 'updated', member: known };
     }
     this.members.set(m.id, m);

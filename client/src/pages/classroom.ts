@@ -62,7 +62,6 @@ function onRoster(changes: RosterChange[]): void {
     } else {
       known.member = member;
       known.tile.update(member.name, member.role, member.muted, member.speaking);
-      if (known.stream) known.stream.muted = member.muted;
       ensureStream(known, member.faps);
     }
   }
@@ -73,7 +72,8 @@ function onRoster(changes: RosterChange[]): void {
 function ensureStream(r: Remote, faps: FapStream | undefined): void {
   if (r.stream || !faps || !ctx || !client) return;
   try {
-    r.stream = new RemoteStream(ctx, faps, r.member.audioRate, client.latency);
+    // their own model's latency (Participant.algorithmic_latency_samples); mine only if the server did not say
+    r.stream = new RemoteStream(ctx, faps, r.member.audioRate, r.member.latency || client.latency);
     r.tile.driver.bind(r.stream.fapIds);
   } catch (e) {
     errorEl.textContent = `participant ${r.member.name}: ${e instanceof Error ? e.message : e}`;
@@ -104,7 +104,7 @@ async function join(): Promise<void> {
       for (const r of remotes.values()) ensureStream(r, r.member.faps);
     },
     onRoster: (changes) => onRoster(changes),
-    onAudio: (id, chunk) => remotes.get(id)?.stream?.onAudio(chunk),
+    onAudio: (id, chunk, firstSample) => remotes.get(id)?.stream?.onAudio(chunk, firstSample),
     onFaps: (id, faps) => remotes.get(id)?.stream?.onFaps(faps),
     onOwnFaps: (faps, streamStart) => {
       const got = own.decoder?.push(faps);
@@ -197,7 +197,8 @@ requestAnimationFrame(frame);
   participants: () => [...remotes.values()].map((r) => ({
     id: r.member.id, name: r.member.name, role: r.member.role, muted: r.member.muted, speaking: r.tile.el.classList.contains('speaking'),
     label: r.tile.el.querySelector('figcaption')?.textContent ?? '',
-    chunks: r.stream?.player.chunks ?? 0, frames: r.stream?.frames ?? 0, waited: r.stream?.waited ?? 0, lost: r.stream?.lost ?? 0,
+    chunks: r.stream?.player.chunks ?? 0, frames: r.stream?.frames ?? 0, stale: r.stream?.stale ?? 0, lost: r.stream?.lost ?? 0, lostSamples: r.stream?.lostSamples ?? 0,
+    latency: r.stream?.latency ?? NaN,
     reanchors: r.stream?.player.scheduler.reanchors ?? 0, delay: r.stream?.player.scheduler.delay ?? NaN,
     jitter: r.stream ? { ...r.stream.jitter.stats } : null,
   })),
