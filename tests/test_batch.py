@@ -116,7 +116,8 @@ def test_each_stream_equals_its_own_session(model, utterances, options):
         for c in chunking(rng, len(audio), low, high):
             chunks += [0] * int(rng.random() < 0.15) + [c]  # some ticks without audio for a stream
         streams[k] = (audio, chunks)
-    batch = StreamBatch(model, backend="numpy", capacity=2, **options)  # capacity 2: slots grow mid-run
+    # capacity 2: slots grow mid-run; a ring of 8192 samples wraps several times per stream
+    batch = StreamBatch(model, backend="numpy", capacity=2, max_pending_samples=4100, **options)
     blocks = run_batch(batch, streams, start_tick={0: 0, 1: 0, 2: 3, 3: 10, 4: 25})
     for k, (audio, chunks) in streams.items():
         reference = session_output(model, audio, [c for c in chunks if c], **options)

@@ -24,6 +24,8 @@ buffers are bounded).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..errors import InputError
@@ -109,7 +111,6 @@ class StreamBatch:
         self._C = 1 << int(np.ceil(np.log2(self.max_pending_samples + self._n_fft + 1)))
         self._R = self.lag_frames + 1
         self._Rv = 2 * self._radius + self.lag_frames + self._C // self._hop + 8
-        self._arange_fft = np.arange(self._n_fft)
         self._arange_fir = np.arange(-self._radius, self._radius + 1)
 
         self._ids: dict[int, int] = {}  # stream id -> slot
@@ -170,7 +171,12 @@ class StreamBatch:
         y = np.asarray(samples)
         if y.size == 0:
             return
-        y = as_mono_float(y)
+        if y.ndim == 1 and y.dtype == np.float32 and math.isfinite(float(np.add.reduce(y))):
+            pass  # the hot path: finite mono float32 (a finite sum means finite samples)
+        elif y.ndim == 1 and y.dtype == np.int16:
+            y = y.astype(np.float32) * np.float32(1.0 / 32768.0)  # = as_mono_float (power of two)
+        else:
+            y = as_mono_float(y)  # validates (names the problem) and converts
         self._write(slot, y, stream_id)
         self._received[slot] += y.size
 
@@ -201,7 +207,7 @@ class StreamBatch:
         """(Re)allocate the per-slot arrays for ``cap`` slots, keeping the existing rows."""
         N, nv, R = self._N, self._nv, self._R
         shapes = {
-            "_ring": ((self._C,), np.float32),
+            "_ring": ((self._C + self._n_fft,), np.float32),  # [C, C + n_fft) mirrors [0, n_fft)
             "_written": ((), np.int64),  # padded samples in the ring (starts at n_fft // 2 zeros)
             "_received": ((), np.int64),
             "_n_frames": ((), np.int64),  # feature frames computed (= decoded frames fed)
@@ -228,6 +234,7 @@ class StreamBatch:
         ids[:old] = self._slot_ids
         self._slot_ids = ids
         self._free.extend(range(cap - 1, old - 1, -1))
+        self._frames_view = np.lib.stride_tricks.sliding_window_view(self._ring, self._n_fft, axis=1)
         self._cap = cap
 
     def _reset_slot(self, slot: int) -> None:
@@ -247,17 +254,22 @@ class StreamBatch:
                 f"stream {stream_id}: pushing {y.size} samples would buffer {pending}, more than the ring "
                 f"holds ({self._C}, max_pending_samples={self.max_pending_samples}); call tick() more often"
             )
-        C = self._C
-        pos = w % C
+        C, n_fft, ring = self._C, self._n_fft, self._ring[slot]
+        pos = w & (C - 1)
         first = min(y.size, C - pos)
-        self._ring[slot, pos : pos + first] = y[:first]
+        ring[pos : pos + first] = y[:first]
+        if pos < n_fft:  # keep the mirror: a frame that starts near C reads on contiguously
+            stop = min(pos + first, n_fft)
+            ring[C + pos : C + stop] = y[: stop - pos]
         if first < y.size:
-            self._ring[slot, : y.size - first] = y[first:]
+            rest = y[first:]
+            ring[: rest.size] = rest
+            ring[C : C + min(rest.size, n_fft)] = rest[:n_fft]
         self._written[slot] = w + y.size
 
     # -- internals: the tick ------------------------------------------------------------------
     def _numpy_static(self, frames: np.ndarray) -> np.ndarray:
-        spectrum = np.fft.rfft(frames.astype(np.float64) * self._window, axis=1)
+        spectrum = np.fft.rfft(np.multiply(frames, self._window), axis=1)  # float32 * float64 -> float64
         power = spectrum.real**2 + spectrum.imag**2
         bands = power @ self._bands
         np.maximum(bands, self._floor, out=bands)
@@ -277,9 +289,7 @@ class StreamBatch:
             row_slot = np.repeat(slots, counts)
             row_start = np.cumsum(counts) - counts
             t = np.repeat(first - row_start, counts) + np.arange(K)
-            index = (t * hop)[:, None] + self._arange_fft
-            index &= self._C - 1
-            frames = self._ring[row_slot[:, None], index]
+            frames = self._frames_view[row_slot, (t * hop) & (self._C - 1)]  # (K, n_fft) copy
             audio = np.asarray(self._static(frames), dtype=np.float32).astype(np.float64)
             self._n_frames[slots] = first + counts
             # 2. one log-density call; conditional means of every state (and component) per frame
@@ -439,9 +449,10 @@ class StreamBatch:
             windows = self._visual[row_slot[:, None], index]  # (K, 2r + 1, nv)
             values = np.einsum("kwv,w->kv", windows, self._kernel)
             stamps = out_index * (self._hop * step)
-            split = np.cumsum(counts)[:-1]
-            values_by = np.split(values, split)
-            stamps_by = np.split(stamps, split)
+            ends = np.cumsum(counts).tolist()
+            starts = [0] + ends[:-1]
+            values_by = [values[a:b] for a, b in zip(starts, ends)]
+            stamps_by = [stamps[a:b] for a, b in zip(starts, ends)]
         else:
             values_by = [np.empty((0, nv))] * len(slots)
             stamps_by = [np.empty(0, dtype=np.int64)] * len(slots)
