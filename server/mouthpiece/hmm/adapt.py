@@ -167,6 +167,9 @@ def map_adapt(
         new_mean_c = means - center
         if "means" in adapt:
             new_mean_c = np.where(ok[:, None], (tau * mu0_c + s1) / safe[:, None], new_mean_c)
+            new_means = new_mean_c + center
+        else:
+            new_means = means  # bit-for-bit the prior's
         if "covars" in adapt:
             s2 = (resp.T @ (Xc[:, :, None] * Xc[:, None, :]).reshape(-1, D * D)).reshape(K, D, D)
             # MAP mean is used inside the covariance estimate whether or not means are adapted
@@ -181,7 +184,7 @@ def map_adapt(
                 new_cov = np.diagonal(new_cov, axis1=-2, axis2=-1)[:, :, None] * np.eye(D)
             covars = np.where(ok[:, None, None], new_cov, covars)
             covars = _floor_covars(covars, ref_var, floor, diag)
-        means = new_mean_c + center
+        means = new_means
 
     model = JointHMM.from_params(
         startprob,
