@@ -54,9 +54,11 @@ try {
   failures.push(...checkMotion(result.wav, 'wav'));
   const fapLog = await page.evaluate(() => window.__fapLog);
   result.pixelLag = pixelLag(played.samples, fapLog);
-  // the estimator must see a known offset: the same frames 60 ms later must measure as -60 ms
+  // the estimator must see a known offset: the same frames 60 ms later must measure as -60 ms.
+  // Pixels are sampled every 40 ms, so on a loaded machine (late samples) its resolution is about
+  // half a sampling interval: allow 25 ms.
   result.pixelLag.shifted60 = pixelLag(played.samples, fapLog.map(([t, v]) => [t + 0.06, v])).lagMs;
-  if (!(Math.abs(result.pixelLag.shifted60 + 60) <= 15)) failures.push(`pixel lag estimator does not recover a 60 ms shift (got ${result.pixelLag.shifted60})`);
+  if (!(Math.abs(result.pixelLag.shifted60 + 60) <= 25)) failures.push(`pixel lag estimator does not recover a 60 ms shift (got ${result.pixelLag.shifted60})`);
   if (!(result.pixelLag.r > 0.5)) failures.push(`pixels do not follow the FAP track (best r ${result.pixelLag.r?.toFixed(2)})`);
   else if (!(Math.abs(result.pixelLag.lagMs) <= 20)) failures.push(`pixel A/V lag ${result.pixelLag.lagMs.toFixed(1)} ms exceeds 20 ms`);
   const off = await page.evaluate(() => window.__mouthpiece.offsets());
