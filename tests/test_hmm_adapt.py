@@ -119,3 +119,34 @@ def test_bad_arguments(prior, shifted):
         map_adapt(prior, shifted, n_iter=-2)
     with pytest.raises(InputError, match="features"):
         map_adapt(prior, shifted[:, :3])
+
+
+# ------------------------------------------------------------------ the leave-speaker-out evaluation
+
+
+def test_leave_speaker_out_evaluation_scores_every_system(tmp_path):
+    from corpus_factory import make_corpus
+
+    from mouthpiece.eval.adaptation import AdaptationConfig, render_table, run_adaptation
+    from mouthpiece.eval.experiments import ExperimentConfig, by_speaker, segment
+    from mouthpiece.features import FeatureConfig
+    from mouthpiece.training import load_corpus_observations
+
+    make_corpus(tmp_path, 2, seed=5, seconds=6.0, speaker="alice")
+    make_corpus(tmp_path, 2, seed=6, seconds=6.0, speaker="bob")
+    speakers = by_speaker(segment(load_corpus_observations(tmp_path, FeatureConfig.paper()), 3.0, 100.0))
+    config = AdaptationConfig(
+        experiment=ExperimentConfig(n_states=4, n_iter=5, folds=2, method="posterior"),
+        relevances=(0.0, np.inf), adapt_iter=2, pooled_gmm=False,
+    )
+    res = run_adaptation(speakers, ["alice"], config, log=lambda m: None)
+    systems = config.systems()
+    assert systems == ["si", "sd-hmm", "sd-gmm", "map-means-tau0", "map-means-tauinf", "map-all-tau0", "map-all-tauinf"]
+    frames = sum(len(o) for o in speakers["alice"])
+    assert all(res["alice"][s]["frames"] == frames for s in systems)
+    # infinite relevance is the SI model itself
+    assert res["alice"]["map-all-tauinf"]["nmse"] == pytest.approx(res["alice"]["si"]["nmse"])
+    assert res["mean"]["si"]["nmse"] == res["alice"]["si"]["nmse"]
+    assert "| map-all-tau0 |" in render_table(res, ["alice"], systems)
+    with pytest.raises(InputError, match="carol"):
+        run_adaptation(speakers, ["carol"], config)
