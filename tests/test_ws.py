@@ -61,7 +61,7 @@ class Result:
     @property
     def error(self) -> pb.Error:
         errors = self.of("error")
-        assert len(errors) == 1, self.messages
+        assert len(errors) == 1, (self.close_code, self.close_reason, self.messages[-3:])
         return errors[0]
 
 
@@ -266,14 +266,17 @@ def test_bad_sessions_do_not_disturb_a_good_one(server, pcm, default_bundle):
     assert health["status"] == "ok" and health["sessions"] == 0
 
 
-def test_slow_client_is_disconnected_with_too_slow(tmp_path, default_bundle, pcm):
+@pytest.mark.parametrize("engine", ["batch", "session"])
+def test_slow_client_is_disconnected_with_too_slow(tmp_path, default_bundle, pcm, engine):
     """A client that sends audio but never reads: bounded queue, then Error TOO_SLOW and close 4012.
 
     Small socket buffers on both ends so that the kernel absorbs neither megabytes of FAP frames (server
     SO_SNDBUF, client SO_RCVBUF) nor a backlog of audio (client SO_SNDBUF, server SO_RCVBUF); the server's own
-    buffering is the queue plus the transport's 64 KiB."""
+    buffering is the queue plus the transport's 64 KiB. The batch engine sends one FapFrames message per tick
+    (all the frames of the audio pushed since the last one), so a client streaming faster than real time fills
+    the 64 KiB with fewer, bigger messages; a 2 ms tick makes it fill in seconds, as with one message per chunk."""
     settings = make_settings(tmp_path, default_model_dir=default_bundle, send_queue_frames=8, send_timeout_s=0.5,
-                             idle_timeout_s=10)
+                             idle_timeout_s=10, engine=engine, tick_ms=2.0)
 
     async def main(srv):
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)

@@ -11,6 +11,7 @@ from pathlib import Path
 from fastapi import FastAPI
 
 from mouthpiece import __version__
+from mouthpiece.api.engine import BatchEngine
 from mouthpiece.api.errors import install_error_handlers
 from mouthpiece.api.registry import Registry
 from mouthpiece.api.routes import health, models
@@ -82,14 +83,22 @@ def create_app(settings: Settings) -> FastAPI:
                 log.info("default model registered", extra={"fields": {"model": info.id, "path": str(source)}})
         await registry.start()
         app.state.registry = registry
+        engine = None
+        if settings.engine == "batch":  # /ws/synthesize streams of one model share a StreamBatch, ticked here
+            engine = BatchEngine(settings.tick_ms, max_pending_samples=max(16384, settings.max_audio_chunk_samples))
+            await engine.start()
+        app.state.engine = engine
         if not settings.token_required:
             log.warning("dev mode without MOUTHPIECE_API_TOKEN: model upload and delete are open to anyone")
         log.info("server ready", extra={"fields": {"models": len(registry), "data_dir": str(settings.data_dir),
-                                                   "max_sessions": settings.max_sessions}})
+                                                   "max_sessions": settings.max_sessions,
+                                                   "engine": settings.engine, "tick_ms": settings.tick_ms}})
         try:
             yield
         finally:
             log.info("server stopping", extra={"fields": {"sessions": app.state.sessions.active}})
+            if engine is not None:
+                await engine.stop()
 
     app = FastAPI(title="Mouthpiece", version=__version__, lifespan=lifespan,
                   description="Voice-driven MPEG-4 talking head: REST model registry and the "

@@ -49,6 +49,11 @@ class Settings(BaseSettings):
                                                           "client counts as too slow")
     end_grace_s: float = Field(0.25, ge=0, description="after End, how long a client's stray messages are "
                                                        "still read (and answered with an error)")
+    engine: Literal["batch", "session"] = Field(
+        "batch", description="/ws/synthesize streams: 'batch' = one StreamBatch per model ticked every tick_ms "
+                             "(models it refuses fall back per connection), 'session' = one StreamSession each")
+    tick_ms: float = Field(20.0, gt=0, le=1000, description="batch engine: milliseconds between two ticks "
+                                                             "(adds up to this much latency)")
     redis_url: str | None = Field(None, description="Redis for cross-instance rooms (later); None = in-process")
     default_model_dir: Path | None = Field(_REPO / "models" / "default",
                                            description="bundle (file or directory) registered as the default")

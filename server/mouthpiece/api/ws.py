@@ -1,11 +1,27 @@
 """WebSocket ``/ws/synthesize``: PCM16 audio in, FAP frames out (wire format: proto/mouthpiece/v1).
 
-A thin loop around one :class:`mouthpiece.synth.stream.StreamSession` per connection::
+Two engines (``Settings.engine``), the same wire behaviour:
+
+``batch`` (default): every connection is one stream of a shared :class:`mouthpiece.synth.batch.StreamBatch`
+per model (``mouthpiece.api.engine.BatchEngine``)::
+
+    Hello ─▶ Ready    AudioChunk ─▶ batch.push    (every tick_ms: batch.tick ─▶ FapFrames of every stream)
+    End ─▶ batch.flush ─▶ FapFrames, End, 1000    disconnect / error ─▶ batch.remove
+
+Models the batch refuses (``deltas > 0``, any ``InputError``) fall back to ``session`` for that connection.
+
+``session``: one :class:`mouthpiece.synth.stream.StreamSession` per connection, pushed inline::
 
     client Hello ─▶ Ready     AudioChunk ─▶ session.push ─▶ FapFrames     End ─▶ flush ─▶ FapFrames, End, 1000
 
 Everything the client can get wrong becomes ``Error{code, message}`` followed by close code
 ``4000 + code`` (``mouthpiece.wire.codec.CloseCode``); only that connection ends.
+
+Batch engine: the tick task must never wait for one client, so it hands a stream's frames to
+:meth:`Connection.deliver` (synchronous): encoded into the send queue while it has room, else into a per-connection
+backlog that a drainer task moves into the queue under the same rule as below (wait at most
+``send_timeout_s``, then ``TOO_SLOW``). While a backlog exists the receive loop reads no more audio, and no
+stream may push more than one chunk limit between two ticks, so the backlog is bounded by one chunk's frames.
 
 Backpressure: outgoing messages go through a bounded queue (``Settings.send_queue_frames`` WebSocket
 messages) drained by one sender task. The sender blocks when the transport's buffer is full (the client does
@@ -14,13 +30,14 @@ audio: TCP pushes back on a client that sends faster than real time); if no room
 ``Settings.send_timeout_s`` the client is disconnected with ``TOO_SLOW`` (4012). Memory per connection is
 bounded by the queue plus the transport's 64 KiB high-water mark.
 
-``session.push`` runs inline on the event loop: one 10-100 ms chunk costs well under a millisecond
+Session engine: ``session.push`` runs inline on the event loop: one 10-100 ms chunk costs well under a millisecond
 (benchmarks/ws_load.py measures it), less than a thread-pool hand-off.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import math
 import time
@@ -29,7 +46,9 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, WebSocket
 
+from mouthpiece.api.engine import BatchStream
 from mouthpiece.errors import InputError, ModelError
+from mouthpiece.synth.stream import StreamSession
 from mouthpiece.wire.hello import choose_output_step, open_stream  # noqa: F401 (choose_output_step re-exported)
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
@@ -71,10 +90,16 @@ class _Disconnected(Exception):
 class Connection:
     """One /ws/synthesize connection: protocol state, the session, the bounded send queue."""
 
-    def __init__(self, ws: WebSocket, settings, registry) -> None:
+    def __init__(self, ws: WebSocket, settings, registry, engine=None) -> None:
         self.ws = ws
         self.settings = settings
         self.registry = registry
+        self.engine = engine  # BatchEngine, or None: one StreamSession per connection
+        self.batched = False
+        self._backlog: collections.deque[bytes] = collections.deque()
+        self._drainer: asyncio.Task | None = None
+        self._fatal: BaseException | None = None  # set by the tick side; the conversation task raises it
+        self.main: asyncio.Task | None = None
         self.queue: asyncio.Queue[bytes | None] = asyncio.Queue(maxsize=settings.send_queue_frames)
         self.sender: asyncio.Task | None = None
         self.session = None
@@ -156,6 +181,82 @@ class Connection:
             await self.enqueue(pb.ServerMessage(faps=self.encoder.encode(part)))
         self.frames_out += n
 
+    # ── batch engine: frames arrive from the tick task ──
+
+    def deliver(self, block) -> None:
+        """A FapBlock from the tick task (None: the batch failed). Never blocks and never raises."""
+        if self._fatal is not None or self._send_failed is not None:
+            return
+        try:
+            if block is None:
+                raise RuntimeError("the batch tick failed (see the server log)")
+            n = len(block)
+            if n == 0:
+                return
+            if block.first_index != self.encoder.next_frame:
+                raise RuntimeError(f"batch produced frame {block.first_index}, the encoder expected "
+                                   f"{self.encoder.next_frame}")
+            values = np.asarray(block.values)
+            for start in range(0, n, codec.MAX_FAP_FRAMES_PER_MESSAGE):
+                part = values[start:start + codec.MAX_FAP_FRAMES_PER_MESSAGE]
+                data = codec.encode_message(pb.ServerMessage(faps=self.encoder.encode(part)))
+                if not self._backlog:
+                    try:
+                        self.queue.put_nowait(data)
+                        continue
+                    except asyncio.QueueFull:
+                        pass
+                self._backlog.append(data)
+            self.frames_out += n
+            if self._backlog and self._drainer is None:
+                self._drainer = asyncio.create_task(self._drain_backlog(), name="mouthpiece-ws-backlog")
+        except Exception as exc:  # noqa: BLE001 - a bug: this connection ends with INTERNAL, the others go on
+            log.exception("delivering a batch block failed")
+            self._abort(WireError(ErrorCode.INTERNAL, f"internal error: {type(exc).__name__}: {exc}"[:500]))
+
+    def _abort(self, exc: BaseException) -> None:
+        """End the conversation from outside its task: it raises ``exc`` (see ``_run_conversation``)."""
+        if self._fatal is None:
+            self._fatal = exc
+        if self.main is not None and self.main is not asyncio.current_task() and not self.main.done():
+            self.main.cancel()
+
+    async def _put(self, data: bytes) -> None:
+        """``enqueue`` for already encoded bytes: wait (bounded) for room, then TOO_SLOW."""
+        if self._send_failed is not None:
+            raise _Disconnected(None)
+        try:
+            self.queue.put_nowait(data)
+            return
+        except asyncio.QueueFull:
+            pass
+        timeout = self.settings.send_timeout_s
+        try:
+            async with asyncio.timeout(timeout):
+                await self.queue.put(data)
+        except TimeoutError:
+            raise WireError(ErrorCode.TOO_SLOW, f"the client is not reading its FAP frames: "
+                                                f"{self.queue.qsize()} messages have waited {timeout:g} s to be "
+                                                f"sent (limit {self.queue.maxsize})") from None
+
+    async def _drain_backlog(self) -> None:
+        try:
+            while self._backlog:
+                await self._put(self._backlog[0])
+                self._backlog.popleft()
+        except (WireError, _Disconnected) as exc:
+            self._abort(exc)
+        finally:
+            self._drainer = None
+
+    async def wait_backlog(self) -> None:
+        """Wait until the tick side's frames are all in the send queue (raises what stopped them)."""
+        drainer = self._drainer
+        if drainer is not None:
+            await asyncio.shield(drainer)
+        if self._fatal is not None:
+            raise self._fatal
+
     async def drain(self, timeout: float) -> bool:
         """Let the sender finish what is queued, then stop it. True if everything was sent.
 
@@ -223,7 +324,8 @@ class Connection:
         except ModelError as exc:
             raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be loaded: {exc}") from None
         opened = open_stream(model, hello, model_id=model_id, model_name=model.name,
-                             max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
+                             max_audio_chunk_samples=self.settings.max_audio_chunk_samples,
+                             make_stream=self._make_stream if self.engine is not None else None)
         session, fmt, ready = opened.session, opened.fmt, opened.ready
         self.session, self.model_id = session, model_id
         self.encoder = codec.FapEncoder(fmt)
@@ -232,14 +334,45 @@ class Connection:
         self.bytes_out += len(data)
         log.info("session started", extra={"fields": {
             "model": model_id, "fap_rate": fmt.fap_rate, "latency_ms": round(session.latency_ms, 1),
-            "client": _client(self.ws)}})
+            "engine": "batch" if self.batched else "session", "client": _client(self.ws)}})
+
+    def _make_stream(self, model, output_rate: float):
+        """open_stream's factory: a stream of the model's batch, or a StreamSession if the batch refuses it."""
+        try:
+            stream = self.engine.open(model, output_rate, self.deliver)
+        except InputError as exc:
+            log.info("batch engine refused the model; per-stream session", extra={"fields": {
+                "model": model.name, "reason": str(exc)}})
+            return StreamSession(model, input_rate=int(model.feature_config.sr), output_rate=output_rate)
+        self.session, self.batched = stream, True  # closed by close_stream() whatever happens next
+        return stream
+
+    def close_stream(self) -> None:
+        """Leave the batch (a disconnect, an error, or after End); nothing for a StreamSession."""
+        if isinstance(self.session, BatchStream):
+            self.session.close()
+        if self._drainer is not None:
+            self._drainer.cancel()
+            self._drainer = None
+        self._backlog.clear()
 
     async def on_audio(self, chunk: pb.AudioChunk) -> None:
         self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
-        await self.emit(self.session.push(codec.unpack_pcm16(chunk.samples)))
+        samples = codec.unpack_pcm16(chunk.samples)
+        if self.batched:
+            if self._drainer is not None or self._fatal is not None:
+                await self.wait_backlog()  # the client is behind: read no more audio until it catches up
+            await self.session.push(samples)
+        else:
+            await self.emit(self.session.push(samples))
 
     async def on_end(self) -> None:
-        await self.emit(self.session.flush())
+        if self.batched:
+            await self.wait_backlog()
+            self.deliver(self.session.flush())
+            await self.wait_backlog()
+        else:
+            await self.emit(self.session.flush())
         await self.enqueue(pb.ServerMessage(end=pb.End()))
         if not await self.drain(timeout=self.settings.send_timeout_s):
             if self._send_failed is not None:
@@ -287,13 +420,27 @@ def _client(ws: WebSocket) -> str:
     return f"{client.host}:{client.port}" if client else ""
 
 
+async def _run_conversation(conn: Connection) -> None:
+    """``conn.run()``; a cancellation from the tick side (``Connection._abort``) becomes its exception."""
+    conn.main = asyncio.current_task()
+    try:
+        await conn.run()
+    except asyncio.CancelledError:
+        if conn._fatal is not None and conn.main.uncancel() == 0:
+            raise conn._fatal from None
+        raise
+    finally:
+        conn.main = None
+
+
 @router.websocket("/ws/synthesize")
 async def synthesize(websocket: WebSocket) -> None:
     """Audio in, FAP frames out. Protocol: proto/mouthpiece/v1/stream.proto; close codes: proto/README.md."""
     app = websocket.app
     settings, registry, sessions = app.state.settings, app.state.registry, app.state.sessions
     await websocket.accept()
-    conn = Connection(websocket, settings, registry)
+    engine = getattr(app.state, "engine", None) if settings.engine == "batch" else None
+    conn = Connection(websocket, settings, registry, engine)
     if not sessions.try_acquire():
         log.warning("session refused: at the limit", extra={"fields": {"limit": sessions.limit}})
         await conn.fail(WireError(ErrorCode.TOO_MANY_SESSIONS,
@@ -301,7 +448,7 @@ async def synthesize(websocket: WebSocket) -> None:
         return
     outcome: dict[str, Any] = {"result": "ok"}
     try:
-        await conn.run()
+        await _run_conversation(conn)
     except WireError as exc:
         outcome = {"result": "error", "code": exc.code.name, "message": exc.message}
         await conn.fail(exc)
@@ -312,6 +459,7 @@ async def synthesize(websocket: WebSocket) -> None:
         outcome = {"result": "internal", "message": f"{type(exc).__name__}: {exc}"}
         await conn.fail(WireError(ErrorCode.INTERNAL, f"internal error: {type(exc).__name__}: {exc}"[:500]))
     finally:
+        conn.close_stream()
         await conn.stop_sender()
         sessions.release()
         log.info("session ended", extra={"fields": {

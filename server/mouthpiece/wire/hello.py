@@ -4,7 +4,9 @@ and the Ready reply, for both sockets (/ws/synthesize and /ws/classroom/{room}).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from mouthpiece.errors import InputError
 from mouthpiece.synth import StreamSession, SynthesisModel
@@ -30,7 +32,8 @@ def choose_output_step(feature_rate: float, fap_rate: float) -> int:
 
 @dataclass
 class OpenedStream:
-    session: StreamSession
+    session: Any
+    """The stream: a StreamSession, or what ``open_stream``'s ``make_stream`` returned (e.g. a batch stream)."""
     fmt: codec.FapFormat
     ready: pb.Ready
 
@@ -40,8 +43,12 @@ class OpenedStream:
 
 
 def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_name: str,
-                max_audio_chunk_samples: int) -> OpenedStream:
+                max_audio_chunk_samples: int,
+                make_stream: Callable[[SynthesisModel, float], Any] | None = None) -> OpenedStream:
     """Validate ``hello`` against ``model`` and build the session, FAP format and Ready message.
+
+    ``make_stream(model, output_rate)`` builds the stream instead of ``StreamSession(model, input_rate=sr,
+    output_rate=output_rate)``; whatever it returns must have ``latency_samples`` (Ready reports it).
 
     Raises WireError (UNSUPPORTED_SAMPLE_RATE, UNSUPPORTED_FAP_RATE, UNKNOWN_MODEL) with a message that
     names the value.
@@ -55,7 +62,10 @@ def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_
     feature_rate = float(config.frame_rate)
     step = choose_output_step(feature_rate, hello.fap_rate)
     try:
-        session = StreamSession(model, input_rate=sr, output_rate=feature_rate / step)
+        if make_stream is None:
+            session = StreamSession(model, input_rate=sr, output_rate=feature_rate / step)
+        else:
+            session = make_stream(model, feature_rate / step)
         fmt = codec.default_fap_format(model.fap_ids, sample_rate=sr,
                                        frame_period_samples=int(config.hop_length) * step,
                                        keyframe_interval=max(1, int(round(feature_rate / step))))
