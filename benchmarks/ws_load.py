@@ -1,6 +1,11 @@
 """WebSocket load: K concurrent clients stream real speech at real time into ONE server process.
 
     .venv/bin/python benchmarks/ws_load.py [--ks 25,50,100,200,300] [--seconds 10] [--bundle B.mpb]
+                                           [--engine batch|session|both] [--tick-ms 20]
+
+``--engine`` picks the server's /ws/synthesize engine (``MOUTHPIECE_ENGINE``): ``batch`` = one StreamBatch per
+model ticked every ``--tick-ms`` (``MOUTHPIECE_TICK_MS``), ``session`` = one StreamSession per connection;
+``both`` runs a fresh server per engine in the same run and prints their rows side by side.
 
 The server runs in a subprocess (``mouthpiece.api.server``) pinned with ``taskset`` to one core (the last one);
 the clients run in ``--workers`` processes pinned to the other cores, each an asyncio loop of K/workers
@@ -86,8 +91,9 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def start_server(bundle: Path, data_dir: Path, port: int, core: int | None, log: Path) -> subprocess.Popen:
-    env = {**os.environ, "MOUTHPIECE_DEV_MODE": "1", "MOUTHPIECE_MAX_SESSIONS": "5000",
+def start_server(bundle: Path, data_dir: Path, port: int, core: int | None, log: Path, engine: str = "batch",
+                 tick_ms: float = 20.0) -> subprocess.Popen:
+    env = {**os.environ, "MOUTHPIECE_ENGINE": engine, "MOUTHPIECE_TICK_MS": str(tick_ms), "MOUTHPIECE_DEV_MODE": "1", "MOUTHPIECE_MAX_SESSIONS": "5000",
            "MOUTHPIECE_IDLE_TIMEOUT_S": "60", "MOUTHPIECE_LOG_LEVEL": "warning", "MOUTHPIECE_ACCESS_LOG": "0",
            "MOUTHPIECE_CLIENT_DIST_DIR": str(data_dir / "no-client"), "MOUTHPIECE_END_GRACE_S": "0"}
     cmd = [sys.executable, "-m", "mouthpiece.api.server", "--port", str(port), "--data-dir", str(data_dir),
@@ -228,6 +234,44 @@ def run_level(url, pcm, k, workers, seconds, chunk_ms, fap_rate, server_pid, cli
     }
 
 
+def run_engine(args, engine, bundle, pcm, tmp, server_core, client_cores):
+    port = free_port()
+    log = tmp / f"server-{engine}.log"
+    proc = start_server(bundle, tmp / f"data-{engine}", port, server_core, log, engine=engine, tick_ms=args.tick_ms)
+    url = f"ws://127.0.0.1:{port}/ws/synthesize"
+    what = f"engine {engine}" + (f" (tick {args.tick_ms:g} ms)" if engine == "batch" else "")
+    print(f"\n{what}: server pid {proc.pid} pinned to core {server_core}; clients: {args.workers} processes on "
+          f"cores {sorted(client_cores) or 'any'}; model {bundle}; {args.chunk_ms:g} ms chunks, {args.fap_rate:g} fps, "
+          f"{args.seconds:g} s of real speech per client per level", flush=True)
+    print(f"{'engine':>8} {'K':>5} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'server CPU':>10} {'CPU/stream':>11} "
+          f"{'frames':>8} {'missing':>8} {'errors':>6} {'client late p99':>15}  real time?")
+    best_rt, best_target = 0, 0
+    try:
+        # warm-up (not reported): model load, numba/ONNX first calls, allocator; otherwise they land in level 1
+        run_level(url, pcm, 8, 1, 3.0, args.chunk_ms, args.fap_rate, proc.pid, client_cores)
+        for k in [int(x) for x in args.ks.split(",")]:
+            r = run_level(url, pcm, k, min(args.workers, k), args.seconds, args.chunk_ms, args.fap_rate, proc.pid,
+                          client_cores)
+            rt = r["errors"] == 0 and r["missing"] == 0 and r["p99"] < 100 and r["cpu"] < 0.95
+            print(f"{engine:>8} {k:>5} {r['p50']:>8.2f} {r['p99']:>8.2f} {r['max']:>8.1f} {100 * r['cpu']:>9.1f}% "
+                  f"{r['cpu_per_stream_ms']:>8.2f} ms {r['frames']:>8} {r['missing']:>8} {r['errors']:>6} "
+                  f"{r['client_late_p99']:>12.1f} ms  {'yes' if rt else 'NO'} {r['first_error']}"
+                  f"  [load {os.getloadavg()[0]:.2f}]", flush=True)
+            if rt:
+                best_rt = k
+                if r["p99"] <= 20:
+                    best_target = k
+            elif r["errors"] or r["cpu"] >= 0.95:
+                break  # saturated: higher K only gets worse
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return engine, best_rt, best_target
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ks", default="25,50,100,200,300,400", help="client counts to try, rising")
@@ -237,7 +281,11 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=3, help="client processes")
     ap.add_argument("--bundle", type=Path, help="model bundle (default: models/default, else one is built)")
     ap.add_argument("--states", type=int, default=16, help="states of the built model")
+    ap.add_argument("--engine", choices=("batch", "session", "both"), default="both",
+                    help="server engine for /ws/synthesize (both: one server per engine, same run)")
+    ap.add_argument("--tick-ms", type=float, default=20.0, help="batch engine tick period")
     args = ap.parse_args()
+    engines = ["session", "batch"] if args.engine == "both" else [args.engine]
 
     pcm = load_speech()
     tmp = Path(tempfile.mkdtemp(prefix="ws-load-"))
@@ -253,38 +301,20 @@ def main() -> int:
     ncpu = os.cpu_count() or 1
     server_core = ncpu - 1 if ncpu > 1 else None
     client_cores = set(range(ncpu - 1)) if ncpu > 1 else set()
-    port = free_port()
-    log = tmp / "server.log"
-    proc = start_server(bundle, tmp / "data", port, server_core, log)
-    url = f"ws://127.0.0.1:{port}/ws/synthesize"
-    print(f"server pid {proc.pid} pinned to core {server_core}; clients: {args.workers} processes on cores "
-          f"{sorted(client_cores) or 'any'}; model {bundle}; {args.chunk_ms:g} ms chunks, {args.fap_rate:g} fps, "
-          f"{args.seconds:g} s of real speech per client per level", flush=True)
-    print(f"{'K':>5} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'server CPU':>10} {'CPU/stream':>11} "
-          f"{'frames':>8} {'missing':>8} {'errors':>6} {'client late p99':>15}  real time?")
-    best_rt, best_target = 0, 0
     try:
-        for k in [int(x) for x in args.ks.split(",")]:
-            r = run_level(url, pcm, k, min(args.workers, k), args.seconds, args.chunk_ms, args.fap_rate, proc.pid,
-                          client_cores)
-            rt = r["errors"] == 0 and r["missing"] == 0 and r["p99"] < 100 and r["cpu"] < 0.95
-            print(f"{k:>5} {r['p50']:>8.2f} {r['p99']:>8.2f} {r['max']:>8.1f} {100 * r['cpu']:>9.1f}% "
-                  f"{r['cpu_per_stream_ms']:>8.2f} ms {r['frames']:>8} {r['missing']:>8} {r['errors']:>6} "
-                  f"{r['client_late_p99']:>12.1f} ms  {'yes' if rt else 'NO'} {r['first_error']}", flush=True)
-            if rt:
-                best_rt = k
-                if r["p99"] <= 20:
-                    best_target = k
-            elif r["errors"] or r["cpu"] >= 0.95:
-                break  # saturated: higher K only gets worse
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    print(f"largest K that keeps real time: {best_rt}; largest K with p99 added latency <= 20 ms: {best_target} "
-          f"(target: >= 200 on one core)")
+        load = os.getloadavg()
+        print(f"machine: {ncpu} cores, load average before the run {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
+              f"(shared machine: other work on the server's core inflates CPU and latency)", flush=True)
+    except OSError:
+        pass
+    summary = []
+    for engine in engines:
+        summary.append(run_engine(args, engine, bundle, pcm, tmp, server_core, client_cores))
+    print()
+    for engine, best_rt, best_target in summary:
+        extra = f" (tick {args.tick_ms:g} ms)" if engine == "batch" else ""
+        print(f"{engine:>8}{extra}: largest K that keeps real time: {best_rt}; largest K with p99 added latency "
+              f"<= 20 ms: {best_target} (target: >= 200 on one core)")
     print("(CPU/stream: server CPU ms per second of streamed audio, i.e. ‰ of a core)")
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
