@@ -276,7 +276,7 @@ def test_slow_client_is_disconnected_with_too_slow(tmp_path, default_bundle, pcm
     (all the frames of the audio pushed since the last one), so a client streaming faster than real time fills
     the 64 KiB with fewer, bigger messages; a 2 ms tick makes it fill in seconds, as with one message per chunk."""
     settings = make_settings(tmp_path, default_model_dir=default_bundle, send_queue_frames=8, send_timeout_s=0.5,
-                             idle_timeout_s=10, engine=engine, tick_ms=2.0)
+                             idle_timeout_s=10, engine=engine, tick_ms=2.0, error_send_timeout_s=30.0)
 
     async def main(srv):
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -289,13 +289,19 @@ def test_slow_client_is_disconnected_with_too_slow(tmp_path, default_bundle, pcm
             await ws.send(codec.hello().SerializeToString())
             deadline = time.monotonic() + 60
             try:
-                while time.monotonic() < deadline:  # 10 ms chunks → one FapFrames message each
+                # 10 ms chunks. 60,000 of them (10 minutes of audio) make far more FAP bytes than the queue
+                # (8 messages), the transport (64 KiB) and the 4 KiB socket buffers hold, so the server must hit
+                # TOO_SLOW whether or not it keeps reading our audio meanwhile; stop there, or when our sends
+                # block because the server stopped reading, then give it time to decide. The server keeps
+                # trying to deliver the Error for error_send_timeout_s (30 s here), longer than this takes.
+                while time.monotonic() < deadline and sent < 60_000:
                     o = (sent * 160) % (len(pcm) - 160)
                     await asyncio.wait_for(ws.send(codec.audio_chunk(sent, pcm[o:o + 160]).SerializeToString()),
                                            2.0)
                     sent += 1
             except (ConnectionClosed, TimeoutError):
                 pass  # the server stopped reading (it is waiting for us to read) or closed
+            await asyncio.sleep(2.0)
             # start reading now: what is buffered, then the Error and the close frame
             try:
                 async for data in ws:

@@ -47,6 +47,9 @@ class Settings(BaseSettings):
                                                           "counts as too slow and is disconnected")
     send_timeout_s: float = Field(5.0, gt=0, description="how long a full send queue may stay full before the "
                                                           "client counts as too slow")
+    error_send_timeout_s: float = Field(5.0, gt=0, description="how long the server tries to deliver a final "
+                                        "Error and the close frame to a client that does not read, before "
+                                        "dropping the connection")
     end_grace_s: float = Field(0.25, ge=0, description="after End, how long a client's stray messages are "
                                                        "still read (and answered with an error)")
     engine: Literal["batch", "session"] = Field(

@@ -58,7 +58,6 @@ log = logging.getLogger("mouthpiece.api.ws")
 router = APIRouter()
 
 _SENTINEL = None
-SLOW_CLOSE_TIMEOUT_S = 5.0
 """How long a too-slow client is given to take its Error and close frame before the socket is dropped."""
 
 
@@ -394,7 +393,7 @@ class Connection:
 
     async def close(self, code: int, reason: str = "") -> None:
         try:
-            async with asyncio.timeout(SLOW_CLOSE_TIMEOUT_S):
+            async with asyncio.timeout(self.settings.error_send_timeout_s):
                 await self.ws.close(code=int(code), reason=reason)
         except (TimeoutError, RuntimeError, OSError):
             pass
@@ -408,7 +407,7 @@ class Connection:
         else:
             await self.drain(timeout=1.0)  # frames already computed go out before the error
         try:
-            async with asyncio.timeout(SLOW_CLOSE_TIMEOUT_S):
+            async with asyncio.timeout(self.settings.error_send_timeout_s):
                 await self.ws.send_bytes(codec.encode_message(error.to_message()))
         except Exception:  # noqa: BLE001 - the client is gone or not reading: just close
             pass
