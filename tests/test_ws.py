@@ -151,6 +151,22 @@ def test_stream_speech_equals_in_process_session(server, pcm, default_bundle):
     assert np.ptp(q[:, 0]) > 0  # the face moves
 
 
+@pytest.mark.parametrize("engine", ["batch", "session"])
+def test_fap_batching_sends_fewer_larger_messages_with_the_same_frames(tmp_path, default_bundle, pcm, engine):
+    """fap_batch_ms = 200 at 25 fps: every FapFrames message but the last carries a multiple of five frames
+    (more when more were ready at once, as when audio arrives faster than real time), the same values."""
+    settings = make_settings(tmp_path, default_model_dir=default_bundle, engine=engine, fap_batch_ms=200.0)
+    with LiveServer(settings) as srv:
+        res = run(converse(srv.ws, [codec.hello(fap_rate=25.0), *chunks(pcm, 320), codec.end()]))
+    assert res.close_code == CloseCode.NORMAL, (res.close_code, res.messages[-1:])
+    ready, q, firsts = decode_stream(res)
+    sizes = [m.n_frames for m in res.of("faps")]
+    assert len(sizes) >= 2 and all(n >= 5 and n % 5 == 0 for n in sizes[:-1]) and sizes[-1] >= 1, sizes
+    assert list(firsts) == list(np.cumsum([0] + sizes[:-1]))
+    expected, _ = reference_frames(default_bundle, pcm, 320, output_rate=25.0)
+    np.testing.assert_array_equal(q, expected)
+
+
 def test_fap_rate_25_and_big_chunks(server, pcm, default_bundle):
     res = run(converse(server.ws, [codec.hello(fap_rate=25.0), *chunks(pcm, 4000), codec.end()]))
     assert res.close_code == CloseCode.NORMAL

@@ -47,6 +47,9 @@ class Settings(BaseSettings):
                                                           "counts as too slow and is disconnected")
     send_timeout_s: float = Field(5.0, gt=0, description="how long a full send queue may stay full before the "
                                                           "client counts as too slow")
+    fap_batch_ms: float = Field(0.0, ge=0, le=1000, description="hold FAP frames until this much is ready and send "
+                                "them in one message: fewer bytes and messages per second (200 ms: under 1 "
+                                "kbit/s for 4 FAPs at 25 fps) for up to this much more latency; 0 = at once")
     error_send_timeout_s: float = Field(5.0, gt=0, description="how long the server tries to deliver a final "
                                         "Error and the close frame to a client that does not read, before "
                                         "dropping the connection")

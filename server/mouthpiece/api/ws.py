@@ -80,6 +80,42 @@ class SessionCounter:
         self.active -= 1
 
 
+class FrameBatcher:
+    """Holds FAP frames until ``min_frames`` are ready, so that one message carries several frames.
+
+    Fewer, larger FapFrames messages cost less per frame on the wire (framing, keyframes) and in the server
+    (per-message handling), at up to ``min_frames - 1`` frame periods of extra latency.  1 = send at once.
+    """
+
+    def __init__(self, min_frames: int, n_faps: int):
+        self.min_frames = max(1, int(min_frames))
+        self._held = np.empty((0, n_faps))
+
+    def add(self, values: np.ndarray) -> list[np.ndarray]:
+        """Frames ready to send now, as message-sized parts (each <= MAX_FAP_FRAMES_PER_MESSAGE)."""
+        values = np.asarray(values)
+        if self.min_frames == 1 and not len(self._held):
+            ready, self._held = values, self._held[:0]
+        else:
+            held = np.vstack([self._held, values])
+            n = len(held) - len(held) % self.min_frames
+            ready, self._held = held[:n], held[n:]
+        return self._parts(ready)
+
+    def flush(self) -> list[np.ndarray]:
+        ready, self._held = self._held, self._held[:0]
+        return self._parts(ready)
+
+    @property
+    def held(self) -> int:
+        return len(self._held)
+
+    @staticmethod
+    def _parts(values: np.ndarray) -> list[np.ndarray]:
+        step = codec.MAX_FAP_FRAMES_PER_MESSAGE
+        return [values[i:i + step] for i in range(0, len(values), step)]
+
+
 class _Disconnected(Exception):
     def __init__(self, code: int | None) -> None:
         super().__init__(f"client disconnected (code {code})")
@@ -171,12 +207,10 @@ class Connection:
         n = len(block)
         if n == 0:
             return
-        if block.first_index != self.encoder.next_frame:
+        if block.first_index != self.encoder.next_frame + self.batcher.held:
             raise RuntimeError(f"session produced frame {block.first_index}, the encoder expected "
-                               f"{self.encoder.next_frame}")
-        values = np.asarray(block.values)
-        for start in range(0, n, codec.MAX_FAP_FRAMES_PER_MESSAGE):
-            part = values[start:start + codec.MAX_FAP_FRAMES_PER_MESSAGE]
+                               f"{self.encoder.next_frame + self.batcher.held}")
+        for part in self.batcher.add(block.values):
             await self.enqueue(pb.ServerMessage(faps=self.encoder.encode(part)))
         self.frames_out += n
 
@@ -192,26 +226,28 @@ class Connection:
             n = len(block)
             if n == 0:
                 return
-            if block.first_index != self.encoder.next_frame:
+            if block.first_index != self.encoder.next_frame + self.batcher.held:
                 raise RuntimeError(f"batch produced frame {block.first_index}, the encoder expected "
-                                   f"{self.encoder.next_frame}")
-            values = np.asarray(block.values)
-            for start in range(0, n, codec.MAX_FAP_FRAMES_PER_MESSAGE):
-                part = values[start:start + codec.MAX_FAP_FRAMES_PER_MESSAGE]
-                data = codec.encode_message(pb.ServerMessage(faps=self.encoder.encode(part)))
-                if not self._backlog:
-                    try:
-                        self.queue.put_nowait(data)
-                        continue
-                    except asyncio.QueueFull:
-                        pass
-                self._backlog.append(data)
+                                   f"{self.encoder.next_frame + self.batcher.held}")
+            self._deliver_parts(self.batcher.add(block.values))
             self.frames_out += n
-            if self._backlog and self._drainer is None:
-                self._drainer = asyncio.create_task(self._drain_backlog(), name="mouthpiece-ws-backlog")
         except Exception as exc:  # noqa: BLE001 - a bug: this connection ends with INTERNAL, the others go on
             log.exception("delivering a batch block failed")
             self._abort(WireError(ErrorCode.INTERNAL, f"internal error: {type(exc).__name__}: {exc}"[:500]))
+
+    def _deliver_parts(self, parts: list[np.ndarray]) -> None:
+        """Encode message-sized parts and queue them without waiting (a backlog beyond the queue)."""
+        for part in parts:
+            data = codec.encode_message(pb.ServerMessage(faps=self.encoder.encode(part)))
+            if not self._backlog:
+                try:
+                    self.queue.put_nowait(data)
+                    continue
+                except asyncio.QueueFull:
+                    pass
+            self._backlog.append(data)
+        if self._backlog and self._drainer is None:
+            self._drainer = asyncio.create_task(self._drain_backlog(), name="mouthpiece-ws-backlog")
 
     def _abort(self, exc: BaseException) -> None:
         """End the conversation from outside its task: it raises ``exc`` (see ``_run_conversation``)."""
@@ -328,6 +364,7 @@ class Connection:
         session, fmt, ready = opened.session, opened.fmt, opened.ready
         self.session, self.model_id = session, model_id
         self.encoder = codec.FapEncoder(fmt)
+        self.batcher = FrameBatcher(round(self.settings.fap_batch_ms / 1000.0 * fmt.fap_rate), len(model.fap_ids))
         data = codec.encode_message(pb.ServerMessage(ready=ready))
         await self.ws.send_bytes(data)
         self.bytes_out += len(data)
@@ -369,9 +406,12 @@ class Connection:
         if self.batched:
             await self.wait_backlog()
             self.deliver(self.session.flush())
+            self._deliver_parts(self.batcher.flush())
             await self.wait_backlog()
         else:
             await self.emit(self.session.flush())
+            for part in self.batcher.flush():
+                await self.enqueue(pb.ServerMessage(faps=self.encoder.encode(part)))
         await self.enqueue(pb.ServerMessage(end=pb.End()))
         if not await self.drain(timeout=self.settings.send_timeout_s):
             if self._send_failed is not None:
