@@ -100,10 +100,14 @@ export function summarise(samples) {
 }
 
 /** Mouth moves in speech, is still in silence. Returns a list of failures (empty = pass). */
-export function checkMotion(sum, label) {
+export function checkMotion(sum, label, { requireSilence = true } = {}) {
   const fail = [];
   if (sum.speech < 10) fail.push(`${label}: only ${sum.speech} samples depict speech`);
-  if (sum.silence < 5) fail.push(`${label}: only ${sum.silence} samples depict silence`);
+  if (sum.silence < 5) {
+    if (requireSilence) fail.push(`${label}: only ${sum.silence} samples depict silence`);
+    if (!(sum.speechToNeutralMax > 4)) fail.push(`${label}: mouth region never changed by > 4 grey levels during speech (max ${sum.speechToNeutralMax?.toFixed(2)})`);
+    return fail; // the silence comparisons need silence samples
+  }
   if (!(sum.speechToNeutralMax > 4)) fail.push(`${label}: mouth region never changed by > 4 grey levels during speech (max ${sum.speechToNeutralMax?.toFixed(2)})`);
   if (!(sum.speechToPrevMean > 3 * Math.max(0.05, sum.silenceToPrevMean))) fail.push(`${label}: frame-to-frame mouth change in speech (${sum.speechToPrevMean?.toFixed(3)}) is not > 3x that in silence (${sum.silenceToPrevMean?.toFixed(3)})`);
   if (!(sum.silenceToPrevMax < 1.0)) fail.push(`${label}: mouth moved during silence (max frame-to-frame change ${sum.silenceToPrevMax?.toFixed(3)} grey levels)`);

@@ -36,11 +36,20 @@ try {
   await page.click('#mic');
   await page.waitForFunction(() => { const c = window.__mouthpiece.client(); return c && c.framesReceived > 0 && window.__mouthpiece.driver.depicted >= 0.2; }, null, { timeout: 60000 });
   result.firstFrameS = (Date.now() - t0) / 1000;
-  const mic = await page.evaluate(pageSampler, { durationMs: micSeconds * 1000, intervalMs: 40, canvasSel: '#face', boxExpr: BOX, probeExpr: PROBE, keepBest: false });
+  const sampleMic = () => page.evaluate(pageSampler, { durationMs: micSeconds * 1000, intervalMs: 40, canvasSel: '#face', boxExpr: BOX, probeExpr: PROBE, keepBest: false });
+  let mic = await sampleMic();
   result.mic = summarise(mic.samples);
+  if (result.mic.silence < 5) {
+    // Chromium's looped fake microphone sometimes yields no stretch the level track calls silence (< -60 dB for
+    // 0.8 s) inside one window; sample once more, and if the live microphone still shows none, check what was seen
+    // and leave the stillness-in-silence check to phase 2, whose file playback is deterministic.
+    result.mic.retried = true;
+    mic = { samples: mic.samples.concat((await sampleMic()).samples) };
+    result.mic = { ...summarise(mic.samples), retried: true };
+  }
   result.mic.frames = await page.evaluate(() => window.__mouthpiece.client().framesReceived);
   result.mic.connection = await page.textContent('#st-conn');
-  failures.push(...checkMotion(result.mic, 'microphone'));
+  failures.push(...checkMotion(result.mic, 'microphone', { requireSilence: false }));
   if (!(result.mic.frames > 50)) failures.push(`microphone: only ${result.mic.frames} FAP frames received`);
   await page.click('#stop');
 
