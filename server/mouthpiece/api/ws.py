@@ -39,7 +39,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
-import math
 import time
 from typing import Any
 
@@ -49,7 +48,7 @@ from fastapi import APIRouter, WebSocket
 from mouthpiece.api.engine import BatchStream
 from mouthpiece.errors import InputError, ModelError
 from mouthpiece.synth.stream import StreamSession
-from mouthpiece.wire.hello import choose_output_step, open_stream  # noqa: F401 (choose_output_step re-exported)
+from mouthpiece.wire.hello import open_stream
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.codec import ErrorCode, WireError
@@ -188,20 +187,7 @@ class Connection:
         """Queue a message for the sender; wait (bounded) while the queue is full, then give up: TOO_SLOW."""
         if self._send_failed is not None:
             raise _Disconnected(None)
-        data = codec.encode_message(message)
-        try:
-            self.queue.put_nowait(data)
-            return
-        except asyncio.QueueFull:
-            pass
-        timeout = self.settings.send_timeout_s
-        try:
-            async with asyncio.timeout(timeout):
-                await self.queue.put(data)
-        except TimeoutError:
-            raise WireError(ErrorCode.TOO_SLOW, f"the client is not reading its FAP frames: "
-                                                f"{self.queue.qsize()} messages have waited {timeout:g} s to be "
-                                                f"sent (limit {self.queue.maxsize})") from None
+        await self._put(codec.encode_message(message))
 
     async def emit(self, block) -> None:
         n = len(block)
