@@ -15,22 +15,15 @@ sys.path.insert(0, str(REPO / "tests"))
 
 def load_model(states: int = 16):
     """The default model if it exists, otherwise one trained on the synthetic corpus."""
-    from mouthpiece.bundle import load_bundle, write_bundle
+    from mouthpiece.bundle import load_bundle
     from mouthpiece.synth import SynthesisModel
 
     default = REPO / "models" / "default"
     if (default / "manifest.json").is_file():
         return SynthesisModel.from_bundle(load_bundle(default)), "models/default"
-    from corpus_factory import make_corpus
-    from mouthpiece.features import FeatureConfig
-    from mouthpiece.training import TrainOptions, fit_hmm, load_corpus_observations
+    from corpus_factory import make_synthesis_model
 
-    root = Path(tempfile.mkdtemp())
-    config = FeatureConfig.paper()
-    obs = load_corpus_observations(make_corpus(root / "c", 6, seed=7), config)
-    hmm = fit_hmm(obs, TrainOptions(n_states=states, n_iter=10))
-    path = write_bundle(root / "m.zip", hmm=hmm, feature_config=config, fap_ids=[51, 52, 59, 60], n_audio=4, name="bench")
-    return SynthesisModel.from_bundle(load_bundle(path)), f"synthetic {states}-state model"
+    return make_synthesis_model(Path(tempfile.mkdtemp()), "bench", n_states=states), f"synthetic {states}-state model"
 
 
 def load_speech(seconds: float = 10.0) -> tuple[np.ndarray, str]:
@@ -47,3 +40,23 @@ def load_speech(seconds: float = 10.0) -> tuple[np.ndarray, str]:
 
     y, _ = make_utterance(np.random.default_rng(0), seconds=seconds)
     return y, "synthetic speech"
+
+
+def wait_for_server(proc, url: str, log, timeout_s: float = 120.0):
+    """Poll ``url`` until it answers 200 (the server subprocess ``proc`` is up); exit with its log if it dies."""
+    import time
+
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"server exited with {proc.returncode}; log {log}:\n{log.read_text()[-2000:]}")
+        try:
+            if httpx.get(url, timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise SystemExit(f"server did not start within {timeout_s:g} s")

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _common import wait_for_server
+
 REPO = Path(__file__).resolve().parents[1]
 SPEECH = REPO.parent / "shared" / "data" / "speech" / "english"
 
@@ -73,8 +75,6 @@ def redis_pid(url: str) -> int | None:
 
 
 def start_server(port: int, data_dir: Path, bundle: Path | None, env_extra: dict, log: Path) -> subprocess.Popen:
-    import httpx
-
     env = {**os.environ, "MOUTHPIECE_DEV_MODE": "1", "MOUTHPIECE_MAX_SESSIONS": "10000",
            "MOUTHPIECE_LOG_LEVEL": "warning", "MOUTHPIECE_ACCESS_LOG": "0",
            "MOUTHPIECE_ROOM_MAX_PARTICIPANTS": "1000", **env_extra}
@@ -84,18 +84,7 @@ def start_server(port: int, data_dir: Path, bundle: Path | None, env_extra: dict
     if bundle is not None:
         cmd += ["--default-model", str(bundle)]
     proc = subprocess.Popen(cmd, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"server exited with {proc.returncode}; log {log}:\n{log.read_text()[-2000:]}")
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/api/rooms", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise SystemExit("server did not start within 120 s")
+    return wait_for_server(proc, f"http://127.0.0.1:{port}/api/rooms", log)
 
 
 # ───────────────────────────── clients (worker processes) ─────────────────────────────

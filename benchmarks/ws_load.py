@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _common import wait_for_server
+
 REPO = Path(__file__).resolve().parents[1]
 SPEECH = REPO.parent / "shared" / "data" / "speech" / "english"
 sys.path.insert(0, str(REPO / "server"))
@@ -101,20 +103,7 @@ def start_server(bundle: Path, data_dir: Path, port: int, core: int | None, log:
     if core is not None and shutil.which("taskset"):
         cmd = ["taskset", "-c", str(core), *cmd]
     proc = subprocess.Popen(cmd, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
-    import httpx
-
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"server exited with {proc.returncode}; log: {log}\n{log.read_text()[-2000:]}")
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise SystemExit("server did not start within 120 s")
+    return wait_for_server(proc, f"http://127.0.0.1:{port}/healthz", log)
 
 
 # ───────────────────────────── clients ─────────────────────────────
