@@ -65,3 +65,20 @@ def make_corpus(folder: Path, n_utterances: int = 8, seed: int = 0, seconds: flo
         write_fap_csv(folder / f"{name}.fap.csv", faps, PAPER_FAPS, 25.0)
         (folder / f"{name}.json").write_text(json.dumps({"speaker": speaker, "language": "en", "style": "speaking"}))
     return folder
+
+
+def make_synthesis_model(root: Path, name: str, n_states: int = 6, n_iter: int = 10):
+    """A small real model: a joint HMM trained on a synthetic corpus, written as a bundle and loaded back."""
+    from mouthpiece.bundle import load_bundle, write_bundle
+    from mouthpiece.features import FeatureConfig
+    from mouthpiece.synth import SynthesisModel
+    from mouthpiece.training import TrainOptions, fit_hmm, load_corpus_observations
+
+    config = FeatureConfig.paper()
+    observations = load_corpus_observations(make_corpus(root / "c", 4, seed=7), config)
+    hmm = fit_hmm(observations, TrainOptions(n_states=n_states, n_iter=n_iter))
+    path = write_bundle(
+        root / "m.zip", hmm=hmm, feature_config=config, fap_ids=list(PAPER_FAPS), n_audio=config.n_features,
+        name=name, decoder={"method": "viterbi", "lag_frames": 4}, smoothing={"sigma_frames": 2.0},
+    )
+    return SynthesisModel.from_bundle(load_bundle(path))

@@ -7,26 +7,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from corpus_factory import make_corpus, make_utterance
-from mouthpiece.bundle import load_bundle, write_bundle
+from corpus_factory import make_synthesis_model, make_utterance
 from mouthpiece.errors import InputError
-from mouthpiece.features import FeatureConfig
 from mouthpiece.features.streaming import StreamingFeatures
 from mouthpiece.synth import StreamSession, SynthesisModel, SynthesisOptions, synthesize_visual
-from mouthpiece.training import TrainOptions, fit_hmm, load_corpus_observations
 
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    root = tmp_path_factory.mktemp("stream")
-    config = FeatureConfig.paper()
-    observations = load_corpus_observations(make_corpus(root / "c", 4, seed=7), config)
-    hmm = fit_hmm(observations, TrainOptions(n_states=6, n_iter=10))
-    path = write_bundle(
-        root / "m.zip", hmm=hmm, feature_config=config, fap_ids=[51, 52, 59, 60], n_audio=4, name="stream-test",
-        decoder={"method": "viterbi", "lag_frames": 4}, smoothing={"sigma_frames": 2.0},
-    )
-    return SynthesisModel.from_bundle(load_bundle(path))
+    return make_synthesis_model(tmp_path_factory.mktemp("stream"), "stream-test")
 
 
 @pytest.fixture(scope="module")
