@@ -129,8 +129,7 @@ class StreamBatch:
     @property
     def latency_samples(self) -> int:
         """Algorithmic latency at the model rate (same as :attr:`StreamSession.latency_samples`)."""
-        config = self.model.feature_config
-        return config.lookahead_samples + (self.lag_frames + self._radius) * config.hop_length
+        return self.model.latency_samples(self.lag_frames, self._radius)
 
     @property
     def latency_ms(self) -> float:

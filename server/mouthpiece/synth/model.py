@@ -59,6 +59,11 @@ class SynthesisModel:
     def n_faps(self) -> int:
         return len(self.fap_ids)
 
+    def latency_samples(self, lag_frames: int, smoothing_radius: int) -> int:
+        """Algorithmic latency at the model rate: feature look-ahead + decoder lag + smoothing radius."""
+        config = self.feature_config
+        return config.lookahead_samples + (int(lag_frames) + int(smoothing_radius)) * config.hop_length
+
     # -- the per-frame hot path (precisions prepared once) -----------------------------------
     @cached_property
     def _audio_density(self) -> tuple:

@@ -110,8 +110,7 @@ class StreamSession:
     @property
     def latency_samples(self) -> int:
         """Algorithmic latency at the model rate: feature look-ahead + lag + smoothing radius."""
-        config = self.model.feature_config
-        return config.lookahead_samples + (self.lag_frames + self._fir.radius) * config.hop_length
+        return self.model.latency_samples(self.lag_frames, self._fir.radius)
 
     @property
     def latency_ms(self) -> float:
