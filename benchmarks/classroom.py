@@ -21,7 +21,6 @@ import argparse
 import asyncio
 import multiprocessing as mp
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import wait_for_server
+from _common import cpu_seconds, free_port, wait_for_server
 
 REPO = Path(__file__).resolve().parents[1]
 SPEECH = REPO.parent / "shared" / "data" / "speech" / "english"
@@ -52,17 +51,6 @@ def load_speech() -> np.ndarray:
         parts = [0.2 * env * sum(np.sin(2 * np.pi * f * t) / k for k, f in enumerate((140, 280, 420, 700), 1))]
     y = np.concatenate(parts)
     return np.clip(np.rint(y * 32767), -32768, 32767).astype(np.int16)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def redis_pid(url: str) -> int | None:

@@ -27,7 +27,7 @@ UNBOUNDED = 100_000
 
 def main() -> None:
     from mouthpiece.bundle import load_bundle, write_bundle
-    from mouthpiece.corpus import align, list_corpus, load_observations
+    from mouthpiece.corpus import list_corpus, load_observations
     from mouthpiece.eval.experiments import by_speaker, folds_of
     from mouthpiece.eval.metrics import pooled
     from mouthpiece.features import FeatureConfig, load_audio, resample

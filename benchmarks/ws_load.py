@@ -28,7 +28,6 @@ import math
 import multiprocessing as mp
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import wait_for_server
+from _common import cpu_seconds, free_port, wait_for_server
 
 REPO = Path(__file__).resolve().parents[1]
 SPEECH = REPO.parent / "shared" / "data" / "speech" / "english"
@@ -80,17 +79,6 @@ def build_bundle(path: Path, pcm: np.ndarray, n_states: int) -> Path:
 
 
 # ───────────────────────────── server ─────────────────────────────
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def start_server(bundle: Path, data_dir: Path, port: int, core: int | None, log: Path, engine: str = "batch",
