@@ -21,6 +21,17 @@ export interface Timers {
 
 export type SocketState = 'idle' | 'connecting' | 'open' | 'waiting' | 'stopped';
 
+/** The browser's WebSocket and window timers, unless a test injects fakes. */
+export function browserSocketDeps(opts: { factory?: (url: string) => SocketLike; timers?: Timers }): {
+  factory: (url: string) => SocketLike;
+  timers: Timers;
+} {
+  return {
+    factory: opts.factory ?? ((u) => new WebSocket(u) as unknown as SocketLike),
+    timers: opts.timers ?? { setTimeout: (f, ms) => setTimeout(f, ms), clearTimeout: (h) => clearTimeout(h as number) },
+  };
+}
+
 export interface ReconnectOptions {
   url: string;
   factory: (url: string) => SocketLike;

@@ -7,7 +7,7 @@ import {
   decodeServerMessage, encodeClientMessage, helloMessage, joinMessage, leaveMessage, muteMessage, WireError,
   type AudioChunk, type FapFrames, type FapStream, type Role,
 } from './codec';
-import { ReconnectingSocket, type SocketLike, type SocketState, type Timers } from './reconnectingSocket';
+import { browserSocketDeps, ReconnectingSocket, type SocketLike, type SocketState, type Timers } from './reconnectingSocket';
 import { Roster, type RosterChange } from './roster';
 
 export interface RoomClientOptions {
@@ -46,8 +46,7 @@ export class RoomClient {
     this.uplink = new AudioUplink(opts.inputRate, (d) => this.socket.send(d));
     this.socket = new ReconnectingSocket({
       url: opts.url,
-      factory: opts.factory ?? ((u) => new WebSocket(u) as unknown as SocketLike),
-      timers: opts.timers ?? { setTimeout: (f, ms) => setTimeout(f, ms), clearTimeout: (h) => clearTimeout(h as number) },
+      ...browserSocketDeps(opts),
       onOpen: () => this.onOpen(),
       onMessage: (d) => this.onMessage(d),
       onState: (s) => opts.onState?.(s),

@@ -8,7 +8,7 @@ import {
 } from './codec';
 import { DelayEstimator } from './delayEstimator';
 import { JitterBuffer } from './jitterBuffer';
-import { ReconnectingSocket, type SocketLike, type SocketState, type Timers } from './reconnectingSocket';
+import { browserSocketDeps, ReconnectingSocket, type SocketLike, type SocketState, type Timers } from './reconnectingSocket';
 
 export interface SynthClientOptions {
   url: string;
@@ -52,8 +52,7 @@ export class SynthClient {
     this.uplink = new AudioUplink(opts.inputRate, (d) => this.socket.send(d));
     this.socket = new ReconnectingSocket({
       url: opts.url,
-      factory: opts.factory ?? ((u) => new WebSocket(u) as unknown as SocketLike),
-      timers: opts.timers ?? { setTimeout: (f, ms) => setTimeout(f, ms), clearTimeout: (h) => clearTimeout(h as number) },
+      ...browserSocketDeps(opts),
       onOpen: () => this.onOpen(),
       onMessage: (d) => this.onMessage(d),
       onState: (s) => opts.onState?.(s),
