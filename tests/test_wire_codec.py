@@ -88,6 +88,24 @@ def test_rice_picks_the_cheapest_parameter() -> None:
         [0b00011011, 0b00011010, 0b11100000])
 
 
+@settings(max_examples=200, deadline=None)
+@given(arrays(np.uint64, st.tuples(st.integers(1, 30), st.integers(1, 4)),
+              elements=st.one_of(st.integers(0, 40), st.integers(0, (1 << 32) - 1))))
+def test_rice_length_is_the_brute_force_minimum(u: np.ndarray) -> None:
+    """The encoder's k per channel (found by a convexity shortcut) costs exactly what the cheapest of all 32
+    parameters costs: the coded length equals the brute-force optimum, bit for bit."""
+    n = u.shape[0]
+    best = 0
+    for col in u.T.astype(object):
+        best += 5 + min(sum(int(x) >> k for x in col) + (k + 1) * n for k in range(32))
+    assert len(codec.rice_encode(u)) == (best + 7) // 8
+    assert np.array_equal(codec.rice_decode(codec.rice_encode(u), n, u.shape[1]), u)
+    for c in range(u.shape[1]):  # and the smallest such k (canonical): the 5-bit header of a 1-channel code
+        col = [int(x) for x in u[:, c]]
+        costs = [sum(x >> k for x in col) + (k + 1) * n for k in range(32)]
+        assert codec.rice_encode(u[:, c:c + 1])[0] >> 3 == costs.index(min(costs))
+
+
 def test_rice_decode_rejects_bad_streams() -> None:
     good = codec.rice_encode(np.array([[4], [5]], np.uint64))
     with pytest.raises(codec.WireError, match="ends inside value 0 of FAP #0"):

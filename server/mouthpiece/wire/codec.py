@@ -315,17 +315,27 @@ def quantise_faps(values: np.ndarray, steps: Sequence[int]) -> np.ndarray:
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 2:
         raise InputError(f"FAP values must be (n_frames, n_faps), got shape {v.shape}")
-    s = np.asarray(steps, dtype=np.float64)
-    if v.shape[1] != s.shape[0]:
-        raise InputError(f"got {v.shape[1]} FAPs per frame, expected {s.shape[0]}")
-    if not np.all(np.isfinite(v)):
-        t, f = np.argwhere(~np.isfinite(v))[0]
-        raise InputError(f"FAP value at frame {t}, FAP #{f} is {v[t, f]}, not finite")
-    q = np.floor(v / s + 0.5)
-    if q.size and np.abs(q).max() > MAX_QUANTISED:
-        t, f = np.unravel_index(np.argmax(np.abs(q)), q.shape)
-        raise InputError(f"FAP value {v[t, f]} at frame {t}, FAP #{f} is beyond ±{MAX_QUANTISED} steps")
-    return q.astype(np.int32)
+    return np.array(_quantise_rows(v.tolist(), steps), dtype=np.int32).reshape(v.shape)
+
+
+def _quantise_rows(rows: list[list[float]], steps: Sequence[int]) -> list[list[int]]:
+    """:func:`quantise_faps` on Python lists: the encoder's per-message path (a frame or a few per message,
+    where a dozen numpy calls would cost more than the arithmetic). Same float64 operations as numpy."""
+    steps = [float(x) for x in steps]
+    out = []
+    for t, row in enumerate(rows):
+        if len(row) != len(steps):
+            raise InputError(f"got {len(row)} FAPs per frame, expected {len(steps)}")
+        q_row = []
+        for f, (x, step) in enumerate(zip(row, steps)):
+            if not math.isfinite(x):
+                raise InputError(f"FAP value at frame {t}, FAP #{f} is {x}, not finite")
+            q = math.floor(x / step + 0.5)
+            if q > MAX_QUANTISED or q < -MAX_QUANTISED:
+                raise InputError(f"FAP value {x} at frame {t}, FAP #{f} is beyond ±{MAX_QUANTISED} steps")
+            q_row.append(q)
+        out.append(q_row)
+    return out
 
 
 def dequantise_faps(q: np.ndarray, steps: Sequence[int], *, dtype: type = np.float32) -> np.ndarray:
@@ -344,14 +354,27 @@ def zigzag_decode(u: np.ndarray) -> np.ndarray:
     return ((u >> np.uint64(1)).astype(np.int64) ^ -((u & np.uint64(1)).astype(np.int64)))
 
 
-def _best_rice_k(u: np.ndarray) -> int:
-    """The k in 0..31 with the fewest bits for ``u`` (ties → smallest k)."""
-    ks = np.arange(_MAX_RICE_K + 1, dtype=np.uint64)
-    bits = (u[:, None] >> ks[None, :]).sum(axis=0) + (ks + 1) * np.uint64(u.shape[0])
-    return int(np.argmin(bits))
+def _rice_k(values: Sequence[int]) -> int:
+    """The k in 0..31 with the fewest bits for ``values`` (ties → smallest k).
+
+    bits(k) = sum(u >> k) + (k + 1)·n, and bits(k + 1) - bits(k) = n - sum(ceil((u >> k) / 2)) never decreases
+    with k (u >> k only shrinks), so bits is convex in k: the first k whose next step does not save is the
+    smallest minimiser.
+    """
+    n = len(values)
+    if n == 1:
+        x, k = values[0], 0
+        while k < _MAX_RICE_K and (x + 1) >> 1 > 1:
+            x >>= 1
+            k += 1
+        return k
+    k = 0
+    while k < _MAX_RICE_K and sum(((x >> k) + 1) >> 1 for x in values) > n:
+        k += 1
+    return k
 
 
-def rice_encode(channels: np.ndarray) -> bytes:
+def rice_encode(channels) -> bytes:
     """Rice-code unsigned values ``(n_values, n_channels)``; per channel a 5-bit k, then its values.
 
     Returns b"" when there are no values. The encoder's k is the bit-count minimum (ties → smallest),
@@ -360,18 +383,21 @@ def rice_encode(channels: np.ndarray) -> bytes:
     u = np.asarray(channels, dtype=np.uint64)
     if u.ndim != 2 or u.shape[0] == 0:
         return b""
-    parts: list[str] = []
-    for c in range(u.shape[1]):
-        col = u[:, c]
-        k = _best_rice_k(col)
-        parts.append(format(k, f"0{_RICE_K_BITS}b"))
-        quotients = (col >> np.uint64(k)).tolist()
-        rems = (col & np.uint64((1 << k) - 1)).tolist()
-        for q, r in zip(quotients, rems):
-            parts.append("0" * q + "1" + (format(r, f"0{k}b") if k else ""))
-    bits = "".join(parts)
-    pad = -len(bits) % 8
-    return int(bits + "0" * pad, 2).to_bytes((len(bits) + pad) // 8, "big")
+    return _rice_encode_columns(u.T.tolist())
+
+
+def _rice_encode_columns(columns: list[list[int]]) -> bytes:
+    acc, nbits = 0, 0  # the bit string so far, as one integer (first bit most significant)
+    for col in columns:
+        k = _rice_k(col)
+        acc, nbits = (acc << _RICE_K_BITS) | k, nbits + _RICE_K_BITS
+        mask, one = (1 << k) - 1, 1 << k
+        for x in col:
+            q = x >> k
+            acc = (acc << (q + 1 + k)) | one | (x & mask)  # q zeros, a one, k remainder bits
+            nbits += q + 1 + k
+    pad = -nbits % 8
+    return (acc << pad).to_bytes((nbits + pad) // 8, "big")
 
 
 def rice_decode(data: bytes, n_values: int, n_channels: int) -> np.ndarray:
@@ -410,31 +436,45 @@ def rice_decode(data: bytes, n_values: int, n_channels: int) -> np.ndarray:
     return out
 
 
-def encode_fap_frames(q: np.ndarray, *, first_frame: int, previous: np.ndarray | None) -> pb.FapFrames:
+def encode_fap_frames(q, *, first_frame: int, previous=None) -> pb.FapFrames:
     """Code quantised frames ``(n_frames, n_faps)`` int; ``previous`` = last frame before them, or None
     for a keyframe (absolute first frame)."""
     q = np.asarray(q, dtype=np.int64)
     if q.ndim != 2:
         raise InputError(f"quantised FAP frames must be (n_frames, n_faps), got shape {q.shape}")
-    n_frames, n_faps = q.shape
+    return _encode_rows(q.tolist(), q.shape[1], first_frame=first_frame,
+                        previous=None if previous is None else np.asarray(previous, dtype=np.int64).ravel().tolist())
+
+
+def _encode_rows(rows: list[list[int]], n_faps: int, *, first_frame: int,
+                 previous: list[int] | None) -> pb.FapFrames:
+    """:func:`encode_fap_frames` on Python lists (the per-message path of :class:`FapEncoder`)."""
+    n_frames = len(rows)
     if n_frames > MAX_FAP_FRAMES_PER_MESSAGE:
         raise InputError(f"{n_frames} FAP frames in one message; at most {MAX_FAP_FRAMES_PER_MESSAGE}")
-    if q.size and np.abs(q).max() > MAX_QUANTISED:
-        raise InputError(f"quantised FAP value {int(np.abs(q).max())} is beyond ±{MAX_QUANTISED}")
+    peak = max((abs(x) for row in rows for x in row), default=0)
+    if peak > MAX_QUANTISED:
+        raise InputError(f"quantised FAP value {peak} is beyond ±{MAX_QUANTISED}")
     if first_frame < 0:
         raise InputError(f"first_frame {first_frame} must be >= 0")
     msg = pb.FapFrames(first_frame=first_frame, n_frames=n_frames)
     if n_frames == 0:
         return msg
     if previous is None:
-        msg.keyframe.extend(int(x) for x in q[0])
-        deltas = np.diff(q, axis=0)
+        msg.keyframe.extend(rows[0])
+        prev, rows = rows[0], rows[1:]
     else:
-        prev = np.asarray(previous, dtype=np.int64).reshape(1, -1)
-        if prev.shape[1] != n_faps:
-            raise InputError(f"previous frame has {prev.shape[1]} FAPs, frames have {n_faps}")
-        deltas = np.diff(np.concatenate([prev, q]), axis=0)
-    msg.residuals = rice_encode(zigzag_encode(deltas))
+        if len(previous) != n_faps:
+            raise InputError(f"previous frame has {len(previous)} FAPs, frames have {n_faps}")
+        prev = previous
+    columns: list[list[int]] = [[] for _ in range(n_faps)]
+    for row in rows:
+        for col, x, p in zip(columns, row, prev):
+            d = x - p
+            col.append(d << 1 if d >= 0 else (-d << 1) - 1)  # zigzag, as protobuf's sint32
+        prev = row
+    if rows:
+        msg.residuals = _rice_encode_columns(columns)
     return msg
 
 
@@ -489,21 +529,29 @@ class FapEncoder:
 
     def encode(self, values: np.ndarray) -> pb.FapFrames:
         """Frames ``(n_frames, n_faps)`` in FAPU (the next ones of the stream) → one FapFrames message."""
-        return self.encode_quantised(quantise_faps(values, self.format.quant_steps))
+        v = np.asarray(values, dtype=np.float64)
+        if v.ndim != 2:
+            raise InputError(f"FAP values must be (n_frames, n_faps), got shape {v.shape}")
+        return self._encode_rows(_quantise_rows(v.tolist(), self.format.quant_steps), v.shape[1])
 
     def encode_quantised(self, q: np.ndarray) -> pb.FapFrames:
         q = np.asarray(q)
         if q.ndim != 2 or q.shape[1] != self.format.n_faps:
             raise InputError(f"FAP frames must be (n_frames, {self.format.n_faps}), got shape {q.shape}")
+        return self._encode_rows(q.astype(np.int64).tolist(), q.shape[1])
+
+    def _encode_rows(self, rows: list[list[int]], n_faps: int) -> pb.FapFrames:
+        if n_faps != self.format.n_faps:
+            raise InputError(f"FAP frames must be (n_frames, {self.format.n_faps}), got {n_faps} FAPs per frame")
         interval = self.format.keyframe_interval
         key = (self._previous is None or interval == 0
                or self.next_frame - (self._last_key or 0) >= interval)
-        msg = encode_fap_frames(q, first_frame=self.next_frame, previous=None if key else self._previous)
-        if q.shape[0]:
+        msg = _encode_rows(rows, n_faps, first_frame=self.next_frame, previous=None if key else self._previous)
+        if rows:
             if key:
                 self._last_key = self.next_frame
-            self._previous = np.asarray(q[-1], dtype=np.int64)
-            self.next_frame += q.shape[0]
+            self._previous = rows[-1]
+            self.next_frame += len(rows)
         return msg
 
     def force_keyframe(self) -> None:
