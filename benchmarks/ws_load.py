@@ -8,9 +8,11 @@ model ticked every ``--tick-ms`` (``MOUTHPIECE_TICK_MS``), ``session`` = one Str
 ``both`` runs a fresh server per engine in the same run and prints their rows side by side.
 
 The server runs in a subprocess (``mouthpiece.api.server``) pinned with ``taskset`` to one core (the last one);
-the clients run in ``--workers`` processes pinned to the other cores, each an asyncio loop of K/workers
-connections. Every client sends ``--chunk-ms`` PCM16 chunks paced at real time (chunk i leaves at
-t0 + (i+1)·chunk: the moment that audio would exist at a microphone) and reads its FapFrames.
+the clients run in ``--workers`` processes pinned to the other cores, each one asyncio loop of K/workers
+connections (``LoadClient``: websockets' sans-I/O protocol on a raw transport, so that 200+ clients fit in one
+core; their own CPU use is printed, "client CPU"). Every client sends ``--chunk-ms`` PCM16 chunks paced at real
+time (chunk i leaves at t0 + (i+1)·chunk: the moment that audio would exist at a microphone) and reads its
+FapFrames.
 
 Added latency of FAP frame n (depicting sample s = n·period): arrival time minus the send time of the chunk that
 completes sample s + algorithmic_latency_samples (Ready), i.e. the time the server took beyond what the
@@ -24,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import math
 import multiprocessing as mp
 import os
 import shutil
@@ -97,57 +98,123 @@ def start_server(bundle: Path, data_dir: Path, port: int, core: int | None, log:
 # ───────────────────────────── clients ─────────────────────────────
 
 
-async def one_client(url: str, pcm: np.ndarray, offset: int, n_chunks: int, chunk: int, start_at: float,
-                     fap_rate: float) -> dict:
-    from websockets.asyncio.client import connect
+class LoadClient(asyncio.Protocol):
+    """One real-time client on websockets' sans-I/O protocol, straight on an asyncio transport.
 
-    from mouthpiece.wire import codec
+    A client must cost far less than the server it measures (this machine has two cores: the clients share one):
+    the chunks are encoded before the start, each send is one timer callback and one ``transport.write``, and a
+    FapFrames message is timestamped in ``data_received``, when the event loop reads it off the socket (not when
+    some coroutine gets round to it). Latencies are computed after the run.
+    """
 
-    chunk_s = chunk / 16000
-    sent_at = np.zeros(n_chunks)
-    lat: list[float] = []
-    late: list[float] = []
-    state = {"frames": 0, "expected": 0, "ready": None}
-    async with connect(url, max_size=None, compression=None, open_timeout=60) as ws:
-        await ws.send(codec.encode_message(codec.hello(fap_rate=fap_rate)))
-        ready = codec.decode_server_message(await ws.recv()).ready
-        period = ready.faps.frame_period_samples
-        need = ready.algorithmic_latency_samples
-        total = n_chunks * chunk
-        # frames that must be final before the End (their sample + latency within the audio sent)
-        state["expected"] = max(0, (total - need) // period + 1) if total >= need else 0
+    def __init__(self, uri, messages: list[bytes], first_due: float, chunk_s: float) -> None:
+        from websockets.client import ClientProtocol
 
-        async def reader():
-            async for data in ws:
-                now = time.monotonic()
-                msg = codec.decode_server_message(data)
-                if msg.WhichOneof("message") != "faps":
-                    continue
-                f0, n = msg.faps.first_frame, msg.faps.n_frames
-                for i in range(n):
-                    s = (f0 + i) * period + need  # samples needed for this frame
-                    c = math.ceil(s / chunk) - 1  # the chunk that completes them
-                    if c < n_chunks and sent_at[c] > 0:
-                        lat.append(now - sent_at[c])
-                state["frames"] += n
+        loop = asyncio.get_running_loop()
+        self.loop, self.messages, self.chunk_s = loop, messages, chunk_s
+        self.first_due = first_due  # loop.time() at which chunk 0 is due
+        self.ws = ClientProtocol(uri, max_size=None)
+        self.transport = None
+        self.done = loop.create_future()
+        self.sent_at = np.zeros(len(messages))
+        self.late: list[float] = []
+        self.arrivals: list[tuple[float, int, int]] = []  # (monotonic time, first frame, frames)
+        self.ready = None
+        self.on_time = 0
+        self.ended = False
 
-        task = asyncio.create_task(reader())
-        loop_t0 = start_at
-        for i in range(n_chunks):
-            due = loop_t0 + (i + 1) * chunk_s
-            delay = due - time.monotonic()
-            if delay > 0:
-                await asyncio.sleep(delay)
+    # transport side
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        self.ws.send_request(self.ws.connect())
+        self._flush()
+
+    def connection_lost(self, exc) -> None:
+        if not self.done.done():
+            if self.ended:
+                self.done.set_result(None)
             else:
-                late.append(-delay)
-            o = (offset + i * chunk) % (len(pcm) - chunk)
-            await ws.send(codec.encode_message(codec.audio_chunk(i, pcm[o:o + chunk])))
-            sent_at[i] = time.monotonic()
-        await asyncio.sleep(0.2)  # frames whose audio is all sent arrive within this
-        on_time = state["frames"]
-        await ws.send(codec.encode_message(codec.end()))
-        await asyncio.wait_for(task, 60)
-    return {"lat": lat, "late": late, "on_time": on_time, "expected": state["expected"]}
+                self.done.set_exception(ConnectionError(f"server closed the connection early: {exc!r}"))
+
+    def _flush(self) -> None:
+        for data in self.ws.data_to_send():
+            if data:
+                self.transport.write(data)
+            elif self.transport.can_write_eof():
+                self.transport.write_eof()
+
+    def data_received(self, data: bytes) -> None:
+        from websockets.frames import Opcode
+        from websockets.http11 import Response
+
+        from mouthpiece.wire import codec
+
+        now = time.monotonic()
+        self.ws.receive_data(data)
+        for event in self.ws.events_received():
+            if isinstance(event, Response):
+                if event.status_code != 101:
+                    self.done.set_exception(ConnectionError(f"handshake failed: HTTP {event.status_code}"))
+                    return
+                self._send(codec.encode_message(codec.hello(fap_rate=self.fap_rate)))
+                continue
+            if event.opcode != Opcode.BINARY:
+                continue
+            msg = codec.decode_server_message(event.data)
+            case = msg.WhichOneof("message")
+            if case == "faps":
+                self.arrivals.append((now, msg.faps.first_frame, msg.faps.n_frames))
+            elif case == "ready":
+                self.ready = msg.ready
+                self.loop.call_at(self.first_due, self._send_chunk, 0)
+            elif case == "end":
+                self.ended = True
+                self.ws.send_close()
+            elif case == "error":
+                self.done.set_exception(RuntimeError(f"server error {msg.error.code}: {msg.error.message}"))
+        self._flush()
+
+    # the paced sender
+    def _send(self, data: bytes) -> None:
+        from websockets.protocol import State
+
+        if self.ws.state is not State.OPEN:  # the server ended the connection (an error): nothing more to send
+            return
+        self.ws.send_binary(data)
+        self._flush()
+
+    def _send_chunk(self, i: int) -> None:
+        late = self.loop.time() - (self.first_due + i * self.chunk_s)
+        if late > 0.001:  # the loop's clock has millisecond resolution
+            self.late.append(late)
+        self._send(self.messages[i])
+        self.sent_at[i] = time.monotonic()
+        if i + 1 < len(self.messages):
+            self.loop.call_at(self.first_due + (i + 1) * self.chunk_s, self._send_chunk, i + 1)
+        else:
+            self.loop.call_later(0.2, self._send_end)  # frames whose audio is all sent arrive within this
+
+    def _send_end(self) -> None:
+        from mouthpiece.wire import codec
+
+        self.on_time = sum(n for _, _, n in self.arrivals)
+        self._send(codec.encode_message(codec.end()))
+
+    def result(self, chunk: int) -> dict:
+        """Added latency of every frame whose audio was all sent (see the module docstring)."""
+        period = self.ready.faps.frame_period_samples
+        need = self.ready.algorithmic_latency_samples
+        total = len(self.messages) * chunk
+        expected = max(0, (total - need) // period + 1) if total >= need else 0
+        lat = []
+        for t, f0, n in self.arrivals:
+            frames = np.arange(f0, f0 + n)
+            c = -(-(frames * period + need) // chunk) - 1  # the chunk that completes each frame's samples
+            ok = c < len(self.messages)
+            sent = self.sent_at[c[ok]]
+            lat.append(t - sent[sent > 0])
+        lat = np.concatenate(lat) if lat else np.zeros(0)
+        return {"lat": lat, "late": self.late, "on_time": self.on_time, "expected": expected}
 
 
 def worker(url, pcm, k, seed, n_chunks, chunk, start_at, fap_rate, out_q):
@@ -157,23 +224,77 @@ def worker(url, pcm, k, seed, n_chunks, chunk, start_at, fap_rate, out_q):
         uvloop.install()
     except ImportError:
         pass
+    from websockets.uri import parse_uri
+
+    from mouthpiece.wire import codec
+
     rng = np.random.default_rng(seed)
     chunk_s = chunk / 16000
+    uri = parse_uri(url)
 
     async def main():
-        # stagger the clients over one chunk so their sends do not all fall on the same instant
-        tasks = [one_client(url, pcm, int(rng.integers(0, len(pcm) - chunk)), n_chunks, chunk,
-                            start_at + chunk_s * j / max(k, 1), fap_rate) for j in range(k)]
-        return await asyncio.gather(*tasks, return_exceptions=True)
+        loop = asyncio.get_running_loop()
+        to_loop = loop.time() - time.monotonic()
+        clients = []
+        for j in range(k):
+            offset = int(rng.integers(0, len(pcm) - chunk))
+            messages = []
+            for i in range(n_chunks):
+                o = (offset + i * chunk) % (len(pcm) - chunk)
+                messages.append(codec.encode_message(codec.audio_chunk(i, pcm[o:o + chunk])))
+            # stagger the clients over one chunk so their sends do not all fall on the same instant
+            first_due = start_at + to_loop + chunk_s * (1 + j / max(k, 1))
+            client = LoadClient(uri, messages, first_due, chunk_s)
+            client.fap_rate = fap_rate
+            clients.append(client)
+        cpu0 = time.process_time()
+        for client in clients:
+            await loop.create_connection(lambda c=client: c, uri.host, uri.port)
+        outcomes = await asyncio.gather(*(asyncio.wait_for(c.done, n_chunks * chunk_s + 120) for c in clients),
+                                        return_exceptions=True)
+        cpu = time.process_time() - cpu0
+        return [o if isinstance(o, BaseException) else c.result(chunk) for c, o in zip(clients, outcomes)], cpu
 
-    results = asyncio.run(main())
-    out_q.put(results)
+    results, cpu = asyncio.run(main())
+    out_q.put((results, cpu))
 
 
-def run_level(url, pcm, k, workers, seconds, chunk_ms, fap_rate, server_pid, client_cores):
+def machine_floor(core: int | None, seconds: float = 3.0, period_s: float = 0.005) -> float:
+    """The machine's own floor, measured just before a level while the server idles: p99 lateness (ms) of a
+    process that does nothing but wake every ``period_s`` on the server's core.
+
+    That is what any process on that core suffers from the machine itself (other tenants' vCPUs, the kernel);
+    printed next to the server's added latency so the two can be told apart. (Not during the level: on this
+    kernel a second runnable process on the server's core waits for the server's time slice, which would
+    measure the probe's competition with the server, and slow the server.)
+    """
+    q: mp.Queue = mp.Queue()
+    probe = mp.Process(target=_sleeper, args=(core, seconds, period_s, q))
+    probe.start()
+    late = np.asarray(q.get(timeout=seconds + 30))
+    probe.join(timeout=10)
+    return 1000 * float(np.percentile(late, 99))
+
+
+def _sleeper(core, seconds, period_s, out_q):
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+    late, t = [], time.monotonic()
+    end = t + seconds
+    while t < end:
+        t += period_s
+        delay = t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        late.append(time.monotonic() - t)
+    out_q.put(late)
+
+
+def run_level(url, pcm, k, workers, seconds, chunk_ms, fap_rate, server_pid, client_cores, server_core):
+    floor_p99 = machine_floor(server_core)
     chunk = int(16000 * chunk_ms / 1000)
     n_chunks = int(seconds * 1000 / chunk_ms)
-    start_at = time.monotonic() + 2.0 + k / 200  # time to connect everybody
+    start_at = time.monotonic() + 3.0 + k / 100  # time to encode the chunks and connect everybody
     q: mp.Queue = mp.Queue()
     procs = []
     per = [k // workers + (1 if i < k % workers else 0) for i in range(workers)]
@@ -190,9 +311,11 @@ def run_level(url, pcm, k, workers, seconds, chunk_ms, fap_rate, server_pid, cli
     c0, t0 = cpu_seconds(server_pid), time.monotonic()
     time.sleep(max(0.5, seconds - 1.5))
     c1, t1 = cpu_seconds(server_pid), time.monotonic()
-    results = []
+    results, client_cpu = [], 0.0
     for _ in procs:
-        results.extend(q.get(timeout=seconds + 180))
+        part, cpu = q.get(timeout=seconds + 180)
+        results.extend(part)
+        client_cpu += cpu
     for p in procs:
         p.join(timeout=30)
     errors = [r for r in results if isinstance(r, BaseException)]
@@ -208,6 +331,8 @@ def run_level(url, pcm, k, workers, seconds, chunk_ms, fap_rate, server_pid, cli
         "max": float(lat.max()) if lat.size else float("nan"), "frames": int(lat.size),
         "cpu": cpu, "cpu_per_stream_ms": 1000 * cpu / k, "missing": missing,
         "client_late_p99": float(np.percentile(late, 99)) if late.size else 0.0,
+        "client_cpu": client_cpu / (seconds + 1.0),
+        "floor_p99": floor_p99,
     }
 
 
@@ -221,18 +346,19 @@ def run_engine(args, engine, bundle, pcm, tmp, server_core, client_cores):
           f"cores {sorted(client_cores) or 'any'}; model {bundle}; {args.chunk_ms:g} ms chunks, {args.fap_rate:g} fps, "
           f"{args.seconds:g} s of real speech per client per level", flush=True)
     print(f"{'engine':>8} {'K':>5} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'server CPU':>10} {'CPU/stream':>11} "
-          f"{'frames':>8} {'missing':>8} {'errors':>6} {'client late p99':>15}  real time?")
+          f"{'frames':>8} {'missing':>8} {'errors':>6} {'client late p99':>15} {'client CPU':>10} {'floor p99':>9}  real time?")
     best_rt, best_target = 0, 0
     try:
         # warm-up (not reported): model load, numba/ONNX first calls, allocator; otherwise they land in level 1
-        run_level(url, pcm, 8, 1, 3.0, args.chunk_ms, args.fap_rate, proc.pid, client_cores)
+        run_level(url, pcm, 8, 1, 3.0, args.chunk_ms, args.fap_rate, proc.pid, client_cores, server_core)
         for k in [int(x) for x in args.ks.split(",")]:
             r = run_level(url, pcm, k, min(args.workers, k), args.seconds, args.chunk_ms, args.fap_rate, proc.pid,
-                          client_cores)
+                          client_cores, server_core)
             rt = r["errors"] == 0 and r["missing"] == 0 and r["p99"] < 100 and r["cpu"] < 0.95
             print(f"{engine:>8} {k:>5} {r['p50']:>8.2f} {r['p99']:>8.2f} {r['max']:>8.1f} {100 * r['cpu']:>9.1f}% "
                   f"{r['cpu_per_stream_ms']:>8.2f} ms {r['frames']:>8} {r['missing']:>8} {r['errors']:>6} "
-                  f"{r['client_late_p99']:>12.1f} ms  {'yes' if rt else 'NO'} {r['first_error']}"
+                  f"{r['client_late_p99']:>12.1f} ms {100 * r['client_cpu']:>9.1f}% {r['floor_p99']:>6.1f} ms  {'yes' if rt else 'NO'} "
+                  f"{r['first_error']}"
                   f"  [load {os.getloadavg()[0]:.2f}]", flush=True)
             if rt:
                 best_rt = k
@@ -255,7 +381,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="audio per client per level")
     ap.add_argument("--chunk-ms", type=float, default=40.0)
     ap.add_argument("--fap-rate", type=float, default=25.0)
-    ap.add_argument("--workers", type=int, default=3, help="client processes")
+    ap.add_argument("--workers", type=int, default=1, help="client processes (on the cores the server is not on)")
     ap.add_argument("--bundle", type=Path, help="model bundle (default: models/default, else one is built)")
     ap.add_argument("--states", type=int, default=16, help="states of the built model")
     ap.add_argument("--engine", choices=("batch", "session", "both"), default="both",

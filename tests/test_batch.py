@@ -210,3 +210,38 @@ def test_errors(model, utterances):
     ]:
         with pytest.raises(InputError, match=message):
             StreamBatch(model, **kwargs)
+
+
+def test_ticking_only_pushed_streams_gives_the_same_frames(model, utterances):
+    """The engine's ``tick(pushed_only=True)``: streams that received nothing in a tick are skipped (no block),
+    and every stream's frames are the same as with full ticks, with pushes on irregular ticks."""
+    rng = np.random.default_rng(11)
+    full, lean = StreamBatch(model), StreamBatch(model)
+    ids = [(full.add(), lean.add()) for _ in range(4)]
+    pos = [0] * len(ids)
+    got_full = {i: [] for i in range(len(ids))}
+    got_lean = {i: [] for i in range(len(ids))}
+    for _ in range(60):
+        pushed = set()
+        for i, (a, b) in enumerate(ids):
+            audio = utterances[i % len(utterances)]
+            if rng.random() < 0.4 and pos[i] < len(audio):  # this stream sends in this tick
+                size = int(rng.integers(80, 1200))
+                full.push(a, audio[pos[i]:pos[i] + size])
+                lean.push(b, audio[pos[i]:pos[i] + size])
+                pos[i] += size
+                pushed.add(i)
+        out_full, out_lean = full.tick(), lean.tick(pushed_only=True)
+        assert set(out_lean) == {ids[i][1] for i in pushed}
+        for i, (a, b) in enumerate(ids):
+            got_full[i].append(out_full[a])
+            if b in out_lean:
+                got_lean[i].append(out_lean[b])
+    for i, (a, b) in enumerate(ids):
+        got_full[i].append(full.flush(a))
+        got_lean[i].append(lean.flush(b))
+        values_full, stamps_full = concat(got_full[i])
+        values_lean, stamps_lean = concat(got_lean[i])
+        assert len(values_full) > 20
+        np.testing.assert_array_equal(stamps_lean, stamps_full)
+        np.testing.assert_allclose(values_lean, values_full, rtol=0, atol=1e-9)  # BLAS over fewer rows

@@ -261,6 +261,15 @@ def test_idle_timeout_before_hello_and_mid_stream(server):
     assert len(res.of("ready")) == 1
 
 
+def test_idle_timer_rearms_while_the_client_keeps_sending(server):
+    """Messages 0.6 s apart for 4.2 s (well past the 1.5 s idle timeout): the one re-armed idle timer counts
+    from the latest message, so the stream ends normally."""
+    frames = [codec.hello(), *(codec.audio_chunk(i, np.zeros(320, np.int16)) for i in range(7)), codec.end()]
+    res = run(converse(server.ws, frames, pause=0.6))
+    assert res.close_code == CloseCode.NORMAL, res
+    assert len(res.of("end")) == 1
+
+
 def test_bad_sessions_do_not_disturb_a_good_one(server, pcm, default_bundle):
     async def good():
         # paced a little so that the bad sessions run while this one streams

@@ -213,7 +213,7 @@ class BatchEngine:
                 continue
             entry.dirty = False
             try:
-                blocks = entry.batch.tick()
+                blocks = entry.batch.tick(pushed_only=True)
             except Exception:  # noqa: BLE001 - a bug must not stop the other models' streams
                 log.exception("batch tick failed", extra={"fields": {"streams": len(entry.batch)}})
                 blocks = {}

@@ -115,6 +115,10 @@ class FrameBatcher:
         return [values[i:i + step] for i in range(0, len(values), step)]
 
 
+def _idle_error(timeout: float) -> WireError:
+    return WireError(ErrorCode.IDLE_TIMEOUT, f"no message from the client for {timeout:g} s (idle timeout)")
+
+
 class _Disconnected(Exception):
     def __init__(self, code: int | None) -> None:
         super().__init__(f"client disconnected (code {code})")
@@ -145,17 +149,34 @@ class Connection:
         self.bytes_out = 0
         self.started = time.monotonic()
         self._send_failed: BaseException | None = None
+        self._waiting_since: float | None = None  # loop time receive() started waiting (default timeout only)
+        self._idle_timer: asyncio.TimerHandle | None = None
 
     # ── receiving ──
 
     async def receive(self, timeout: float | None = None) -> pb.ClientMessage:
-        timeout = self.settings.idle_timeout_s if timeout is None else timeout
-        try:
-            async with asyncio.timeout(timeout):
+        """The next client message; ``IDLE_TIMEOUT`` after ``timeout`` s (default ``idle_timeout_s``) without one.
+
+        The default idle timeout is one timer per connection that re-arms itself (``_check_idle``), not an
+        ``asyncio.timeout`` per message: at ~25 audio chunks per second per stream that timer churn was a
+        visible part of the server's per-message cost. An explicit ``timeout`` (the grace period after End) uses
+        ``asyncio.timeout``.
+        """
+        if timeout is None:
+            loop = asyncio.get_running_loop()
+            self._waiting_since = loop.time()
+            if self._idle_timer is None:
+                self._idle_timer = loop.call_at(self._waiting_since + self.settings.idle_timeout_s, self._check_idle)
+            try:
                 message = await self.ws.receive()
-        except TimeoutError:
-            raise WireError(ErrorCode.IDLE_TIMEOUT, f"no message from the client for {timeout:g} s "
-                                                    f"(idle timeout)") from None
+            finally:
+                self._waiting_since = None
+        else:
+            try:
+                async with asyncio.timeout(timeout):
+                    message = await self.ws.receive()
+            except TimeoutError:
+                raise _idle_error(timeout) from None
         if message["type"] == "websocket.disconnect":
             raise _Disconnected(message.get("code"))
         data = message.get("bytes")
@@ -167,6 +188,21 @@ class Connection:
                 raise WireError(ErrorCode.MESSAGE_TOO_LARGE, f"message of {len(data)} bytes exceeds the limit "
                                                              f"of {self.settings.max_message_bytes} bytes")
         return codec.decode_client_message(data, max_audio_samples=self.settings.max_audio_chunk_samples)
+
+    def _check_idle(self) -> None:
+        """The idle timer fired: end the conversation if it has been waiting for a message for too long."""
+        loop, limit = asyncio.get_running_loop(), self.settings.idle_timeout_s
+        since = self._waiting_since
+        if since is not None and loop.time() - since >= limit:
+            self._idle_timer = None
+            self._abort(_idle_error(limit))
+            return
+        self._idle_timer = loop.call_at((since if since is not None else loop.time()) + limit, self._check_idle)
+
+    def stop_idle_timer(self) -> None:
+        if self._idle_timer is not None:
+            self._idle_timer.cancel()
+            self._idle_timer = None
 
     # ── sending ──
 
@@ -484,6 +520,7 @@ async def synthesize(websocket: WebSocket) -> None:
         outcome = {"result": "internal", "message": f"{type(exc).__name__}: {exc}"}
         await conn.fail(WireError(ErrorCode.INTERNAL, f"internal error: {type(exc).__name__}: {exc}"[:500]))
     finally:
+        conn.stop_idle_timer()
         conn.close_stream()
         await conn.stop_sender()
         sessions.release()

@@ -670,14 +670,23 @@ def _forward_step(log_alpha_prev, log_transmat, log_b_t, out):
 def _backward_window(log_transmat, log_b_window):
     """Scaled backward pass over a window; returns (log_beta0, ok)."""
     n = log_transmat.shape[0]
-    W = log_b_window.shape[0]
     A = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             A[i, j] = math.exp(log_transmat[i, j])
+    out = np.empty(n)
+    ok = _backward_scaled(A, log_b_window, out)
+    return out, ok
+
+
+@njit(cache=True)
+def _backward_scaled(A, log_b_window, out):
+    """``log_beta0`` of :func:`backward_window` into ``out`` in the probability domain (``A`` = exp of the log
+    transition matrix); False if a message underflowed entirely (``out`` is then undefined)."""
+    n = A.shape[0]
     beta = np.ones(n)
     w = np.empty(n)
-    for t in range(W - 1, -1, -1):
+    for t in range(log_b_window.shape[0] - 1, -1, -1):
         m = -np.inf
         for j in range(n):
             if log_b_window[t, j] > m:
@@ -693,13 +702,136 @@ def _backward_window(log_transmat, log_b_window):
             if acc > top:
                 top = acc
         if not top > 0.0:
-            return beta, False
+            return False
         for i in range(n):
             beta[i] /= top
-    out = np.empty(n)
     for i in range(n):
         out[i] = math.log(beta[i]) if beta[i] > 0.0 else -np.inf
-    return out, True
+    return True
+
+
+@njit(cache=True)
+def _backward_log(log_transmat, log_b_window, out):
+    """The log-domain fallback of :func:`backward_window` (a message underflowed in the scaled pass)."""
+    n = log_transmat.shape[0]
+    log_beta = np.zeros(n)
+    v = np.empty(n)
+    for t in range(log_b_window.shape[0] - 1, -1, -1):
+        for j in range(n):
+            v[j] = log_b_window[t, j] + log_beta[j]
+        top = -np.inf
+        for i in range(n):
+            out[i] = _logsumexp_row_plus(log_transmat, i, v)
+            if out[i] > top:
+                top = out[i]
+        for i in range(n):
+            log_beta[i] = out[i] - top
+    for i in range(n):
+        out[i] = log_beta[i]
+
+
+@njit(cache=True)
+def _logsumexp_row_plus(log_transmat, i, v):
+    n = v.shape[0]
+    m = -np.inf
+    for j in range(n):
+        x = log_transmat[i, j] + v[j]
+        if x > m:
+            m = x
+    if m == -np.inf:
+        return -np.inf
+    acc = 0.0
+    for j in range(n):
+        acc += math.exp(log_transmat[i, j] + v[j] - m)
+    return m + math.log(acc)
+
+
+@njit(cache=True)
+def fixed_lag_posterior_batch(slots, counts, row_start, n_frames, log_b_rows, means_rows, log_startprob, transmat,
+                              log_transmat, lag, delta, alpha, log_b_ring, means_ring, visual_ring, n_visual):
+    """Fixed-lag posterior decoding of many streams' new frames, state carried in per-slot rings.
+
+    For stream ``q`` (slot ``slots[q]``) the rows ``row_start[q] .. + counts[q]`` of ``log_b_rows`` (K, N) and
+    ``means_rows`` (K, N, nv) are its frames ending at frame ``n_frames[q] - 1``. Each frame runs one forward
+    filter step (``delta``: the newest normalised log filter per slot; ``alpha``/``log_b_ring``/``means_ring``:
+    rings of the last frames) and, once ``lag`` frames have followed frame ``t - lag``, that frame's smoothed
+    posterior ``gamma`` and its visual vector ``sum_n gamma_n means_n``, appended to the slot's ``visual_ring``.
+    The same arithmetic as :func:`forward_step` and :func:`backward_window` (with its log-domain fallback).
+    """
+    N = transmat.shape[0]
+    R = alpha.shape[1]
+    Rv = visual_ring.shape[1]
+    nv = means_rows.shape[2]
+    p = np.empty(N)
+    v = np.empty(N)
+    g = np.empty(N)
+    log_beta = np.empty(N)
+    window = np.empty((lag, N))
+    for q in range(slots.shape[0]):
+        s = slots[q]
+        c = counts[q]
+        for j in range(c):
+            row = row_start[q] + j
+            t = n_frames[q] - c + j
+            pos = t % R
+            if t == 0:
+                for n in range(N):
+                    v[n] = log_startprob[n] + log_b_rows[row, n]
+            else:
+                top = -np.inf
+                for i in range(N):
+                    if delta[s, i] > top:
+                        top = delta[s, i]
+                for i in range(N):
+                    p[i] = math.exp(delta[s, i] - top)
+                for n in range(N):
+                    acc = 0.0
+                    for i in range(N):
+                        acc += p[i] * transmat[i, n]
+                    v[n] = (math.log(acc) + top if acc > 0.0 else -np.inf) + log_b_rows[row, n]
+            vmax = -np.inf
+            for n in range(N):
+                if v[n] > vmax:
+                    vmax = v[n]
+            acc = 0.0
+            for n in range(N):
+                acc += math.exp(v[n] - vmax)
+            norm = math.log(acc) + vmax
+            for n in range(N):
+                delta[s, n] = v[n] - norm
+                alpha[s, pos, n] = v[n] - norm
+                log_b_ring[s, pos, n] = log_b_rows[row, n]
+                for d in range(nv):
+                    means_ring[s, pos, n, d] = means_rows[row, n, d]
+            if t < lag:
+                continue
+            for k in range(lag):  # frames t-lag+1 .. t, oldest first
+                wpos = (t - lag + 1 + k) % R
+                for n in range(N):
+                    window[k, n] = log_b_ring[s, wpos, n]
+            if lag == 0:
+                for n in range(N):
+                    log_beta[n] = 0.0
+            elif not _backward_scaled(transmat, window, log_beta):
+                _backward_log(log_transmat, window, log_beta)
+            pos0 = (t - lag) % R
+            gmax = -np.inf
+            for n in range(N):
+                g[n] = alpha[s, pos0, n] + log_beta[n]
+                if g[n] > gmax:
+                    gmax = g[n]
+            total = 0.0
+            for n in range(N):
+                g[n] = math.exp(g[n] - gmax)
+                total += g[n]
+            slot_n = n_visual[s]
+            out = slot_n % Rv
+            for d in range(nv):
+                acc = 0.0
+                for n in range(N):
+                    acc += g[n] * means_ring[s, pos0, n, d]
+                visual_ring[s, out, d] = acc / total
+            n_visual[s] = slot_n + 1
 
 
 def backward_window(log_transmat: np.ndarray, log_b_window: np.ndarray) -> np.ndarray:
@@ -722,12 +854,6 @@ def backward_window(log_transmat: np.ndarray, log_b_window: np.ndarray) -> np.nd
     log_transmat = np.ascontiguousarray(log_transmat, dtype=np.float64)
     log_b_window = np.ascontiguousarray(log_b_window, dtype=np.float64)
     out, ok = _backward_window(log_transmat, log_b_window)
-    if ok:
-        return out
-    n = log_transmat.shape[0]
-    log_beta = np.zeros(n)
-    for t in range(log_b_window.shape[0] - 1, -1, -1):
-        v = log_transmat + (log_b_window[t] + log_beta)[None, :]
-        log_beta = log_normalize(v, axis=1)[1]
-        log_beta -= log_beta.max()
-    return log_beta
+    if not ok:
+        _backward_log(log_transmat, log_b_window, out)
+    return out

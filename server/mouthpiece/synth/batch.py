@@ -178,12 +178,22 @@ class StreamBatch:
             y = as_mono_float(y)  # validates (names the problem) and converts
         self._write(slot, y, stream_id)
         self._received[slot] += y.size
+        self._pushed[slot] = True
 
-    def tick(self) -> dict[int, FapBlock]:
-        """Process every stream's newly final frames; returns a block per stream (possibly empty)."""
-        if not len(self._active):
+    def tick(self, *, pushed_only: bool = False) -> dict[int, FapBlock]:
+        """Process every stream's newly final frames; returns a block per stream (possibly empty).
+
+        ``pushed_only``: only the streams that received audio since their last tick, and a block only for
+        those (a stream without new audio has no new frames; the output is the same). With short ticks most
+        streams have nothing new in a given tick, and this skips their per-stream bookkeeping.
+        """
+        slots = self._active
+        if pushed_only:
+            slots = slots[self._pushed[slots]]
+        if not len(slots):
             return {}
-        return self._process(self._active, final=False)
+        self._pushed[slots] = False
+        return self._process(slots, final=False)
 
     def flush(self, stream_id: int) -> FapBlock:
         """End a stream: every remaining frame (including audio pushed since the last tick); the
@@ -218,6 +228,7 @@ class StreamBatch:
             "_visual": ((self._Rv, nv), np.float64),
             "_n_visual": ((), np.int64),
             "_n_smoothed": ((), np.int64),  # feature index of the next frame to smooth
+            "_pushed": ((), np.bool_),  # audio arrived since the stream's last tick
         }
         old = self._cap
         for name, (shape, dtype) in shapes.items():
@@ -243,6 +254,7 @@ class StreamBatch:
         self._n_frames[slot] = 0
         self._n_visual[slot] = 0
         self._n_smoothed[slot] = 0
+        self._pushed[slot] = False
         self._delta[slot] = 0.0
 
     def _write(self, slot: int, y: np.ndarray, stream_id: int) -> None:
@@ -308,6 +320,12 @@ class StreamBatch:
 
     def _decode(self, slots, counts, row_start, log_b, means) -> None:
         L, R = self.lag_frames, self._R
+        if self.method == "posterior":  # one compiled loop over streams and frames (kernels)
+            kernels.fixed_lag_posterior_batch(
+                slots, counts, row_start, self._n_frames[slots], log_b, np.ascontiguousarray(means), self._log_pi,
+                self._A, self._log_A, L, self._delta, self._alpha, self._log_b, self._means, self._visual,
+                self._n_visual)
+            return
         order = np.argsort(-counts, kind="stable")
         s_sorted, c_sorted, r_sorted = slots[order], counts[order], row_start[order]
         viterbi = self.method == "viterbi"
