@@ -1,7 +1,7 @@
 """WebSocket load: K concurrent clients stream real speech at real time into ONE server process.
 
     .venv/bin/python benchmarks/ws_load.py [--ks 25,50,100,200,300] [--seconds 10] [--bundle B.mpb]
-                                           [--engine batch|session|both] [--tick-ms 20]
+                                           [--engine batch|session|both] [--tick-ms 5]
 
 ``--engine`` picks the server's /ws/synthesize engine (``MOUTHPIECE_ENGINE``): ``batch`` = one StreamBatch per
 model ticked every ``--tick-ms`` (``MOUTHPIECE_TICK_MS``), ``session`` = one StreamSession per connection;
@@ -83,7 +83,7 @@ def build_bundle(path: Path, pcm: np.ndarray, n_states: int) -> Path:
 
 
 def start_server(bundle: Path, data_dir: Path, port: int, core: int | None, log: Path, engine: str = "batch",
-                 tick_ms: float = 20.0) -> subprocess.Popen:
+                 tick_ms: float = 5.0) -> subprocess.Popen:
     env = {**os.environ, "MOUTHPIECE_ENGINE": engine, "MOUTHPIECE_TICK_MS": str(tick_ms), "MOUTHPIECE_DEV_MODE": "1", "MOUTHPIECE_MAX_SESSIONS": "5000",
            "MOUTHPIECE_IDLE_TIMEOUT_S": "60", "MOUTHPIECE_LOG_LEVEL": "warning", "MOUTHPIECE_ACCESS_LOG": "0",
            "MOUTHPIECE_CLIENT_DIST_DIR": str(data_dir / "no-client"), "MOUTHPIECE_END_GRACE_S": "0"}
@@ -386,7 +386,7 @@ def main() -> int:
     ap.add_argument("--states", type=int, default=16, help="states of the built model")
     ap.add_argument("--engine", choices=("batch", "session", "both"), default="both",
                     help="server engine for /ws/synthesize (both: one server per engine, same run)")
-    ap.add_argument("--tick-ms", type=float, default=20.0, help="batch engine tick period")
+    ap.add_argument("--tick-ms", type=float, default=5.0, help="batch engine tick period (the server default)")
     args = ap.parse_args()
     engines = ["session", "batch"] if args.engine == "both" else [args.engine]
 

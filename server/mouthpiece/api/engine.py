@@ -128,7 +128,7 @@ class _Entry:
 class BatchEngine:
     """Per-model ``StreamBatch`` es and the task that ticks them every ``tick_ms``."""
 
-    def __init__(self, tick_ms: float = 20.0, *, max_pending_samples: int = 16384) -> None:
+    def __init__(self, tick_ms: float = 5.0, *, max_pending_samples: int = 16384) -> None:
         if not tick_ms > 0:
             raise InputError(f"tick_ms must be > 0, got {tick_ms!r}")
         self.tick_s = float(tick_ms) / 1000.0

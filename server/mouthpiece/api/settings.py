@@ -58,7 +58,7 @@ class Settings(BaseSettings):
     engine: Literal["batch", "session"] = Field(
         "batch", description="/ws/synthesize streams: 'batch' = one StreamBatch per model ticked every tick_ms "
                              "(models it refuses fall back per connection), 'session' = one StreamSession each")
-    tick_ms: float = Field(20.0, gt=0, le=1000, description="batch engine: milliseconds between two ticks "
+    tick_ms: float = Field(5.0, gt=0, le=1000, description="batch engine: milliseconds between two ticks "
                                                              "(adds up to this much latency)")
     redis_url: str | None = Field(None, description="Redis for cross-instance rooms (later); None = in-process")
     default_model_dir: Path | None = Field(_REPO / "models" / "default",
