@@ -107,11 +107,11 @@ class LoadClient(asyncio.Protocol):
     some coroutine gets round to it). Latencies are computed after the run.
     """
 
-    def __init__(self, uri, messages: list[bytes], first_due: float, chunk_s: float) -> None:
+    def __init__(self, uri, messages: list[bytes], first_due: float, chunk_s: float, fap_rate: float) -> None:
         from websockets.client import ClientProtocol
 
         loop = asyncio.get_running_loop()
-        self.loop, self.messages, self.chunk_s = loop, messages, chunk_s
+        self.loop, self.messages, self.chunk_s, self.fap_rate = loop, messages, chunk_s, fap_rate
         self.first_due = first_due  # loop.time() at which chunk 0 is due
         self.ws = ClientProtocol(uri, max_size=None)
         self.transport = None
@@ -146,6 +146,7 @@ class LoadClient(asyncio.Protocol):
     def data_received(self, data: bytes) -> None:
         from websockets.frames import Opcode
         from websockets.http11 import Response
+        from websockets.protocol import State
 
         from mouthpiece.wire import codec
 
@@ -169,7 +170,8 @@ class LoadClient(asyncio.Protocol):
                 self.loop.call_at(self.first_due, self._send_chunk, 0)
             elif case == "end":
                 self.ended = True
-                self.ws.send_close()
+                if self.ws.state is State.OPEN:  # else the server's close frame came in the same read
+                    self.ws.send_close()
             elif case == "error":
                 self.done.set_exception(RuntimeError(f"server error {msg.error.code}: {msg.error.message}"))
         self._flush()
@@ -244,9 +246,7 @@ def worker(url, pcm, k, seed, n_chunks, chunk, start_at, fap_rate, out_q):
                 messages.append(codec.encode_message(codec.audio_chunk(i, pcm[o:o + chunk])))
             # stagger the clients over one chunk so their sends do not all fall on the same instant
             first_due = start_at + to_loop + chunk_s * (1 + j / max(k, 1))
-            client = LoadClient(uri, messages, first_due, chunk_s)
-            client.fap_rate = fap_rate
-            clients.append(client)
+            clients.append(LoadClient(uri, messages, first_due, chunk_s, fap_rate))
         cpu0 = time.process_time()
         for client in clients:
             await loop.create_connection(lambda c=client: c, uri.host, uri.port)
