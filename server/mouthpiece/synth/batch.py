@@ -100,7 +100,6 @@ class StreamBatch:
         self._log_pi = np.asarray(model.log_startprob, dtype=np.float64)
         self._log_A = np.ascontiguousarray(model.log_transmat, dtype=np.float64)
         self._A = np.exp(self._log_A)
-        self._A_T = np.ascontiguousarray(self._A.T)
         gains, offsets = model.avmap.gains_, model.avmap.offsets_
         N, M, nv, na = gains.shape
         self._N, self._M, self._nv = N, M, nv
@@ -326,9 +325,9 @@ class StreamBatch:
                 self._A, self._log_A, L, self._delta, self._alpha, self._log_b, self._means, self._visual,
                 self._n_visual)
             return
+        # Viterbi: one vectorised step per frame index, across the streams that have that frame
         order = np.argsort(-counts, kind="stable")
         s_sorted, c_sorted, r_sorted = slots[order], counts[order], row_start[order]
-        viterbi = self.method == "viterbi"
         for j in range(int(c_sorted[0])):
             m = int(np.count_nonzero(c_sorted > j))
             P = s_sorted[:m]
@@ -338,67 +337,23 @@ class StreamBatch:
             b = log_b[rows]
             self._means[P, pos] = means[rows]
             fresh = t == 0
-            if viterbi:
-                cand = self._delta[P][:, :, None] + self._log_A[None]
-                arg = cand.argmax(axis=1)
-                v = np.take_along_axis(cand, arg[:, None, :], axis=1)[:, 0] + b
-                if fresh.any():
-                    v[fresh] = self._log_pi + b[fresh]
-                    arg[fresh] = 0
-                v -= v.max(axis=1, keepdims=True)
-                self._delta[P] = v
-                self._psi[P, pos] = arg
-                done = t >= L
-                if not done.any():
-                    continue
-                Pc, tc = P[done], t[done]
-                s = v[done].argmax(axis=1)
-                for k in range(L):
-                    s = self._psi[Pc, (tc - k) % R, s]
-                visual = self._means[Pc, (tc - L) % R, s]
-            else:
-                a = self._delta[P]
-                top = a.max(axis=1, keepdims=True)
-                acc = np.exp(a - top) @ self._A
-                with np.errstate(divide="ignore"):
-                    v = np.log(acc) + top + b
-                if fresh.any():
-                    v[fresh] = self._log_pi + b[fresh]
-                vmax = v.max(axis=1, keepdims=True)
-                v -= np.log(np.exp(v - vmax).sum(axis=1, keepdims=True)) + vmax
-                self._delta[P] = v
-                self._alpha[P, pos] = v
-                self._log_b[P, pos] = b
-                done = t >= L
-                if not done.any():
-                    continue
-                Pc, tc = P[done], t[done]
-                log_beta = self._backward(Pc, tc)
-                g = self._alpha[Pc, (tc - L) % R] + log_beta
-                g = np.exp(g - g.max(axis=1, keepdims=True))
-                g /= g.sum(axis=1, keepdims=True)
-                visual = np.einsum("kn,knv->kv", g, self._means[Pc, (tc - L) % R])
-            self._push_visual(Pc, visual)
-
-    def _backward(self, Pc: np.ndarray, tc: np.ndarray) -> np.ndarray:
-        """Scaled backward messages over frames t-L+1 .. t of each stream (as kernels.backward_window)."""
-        L, R = self.lag_frames, self._R
-        beta = np.ones((len(Pc), self._N))
-        ok = np.ones(len(Pc), dtype=bool)
-        for k in range(L):
-            b = self._log_b[Pc, (tc - k) % R]
-            w = np.exp(b - b.max(axis=1, keepdims=True)) * beta
-            beta = w @ self._A_T
-            top = beta.max(axis=1, keepdims=True)
-            ok &= top[:, 0] > 0.0
-            top[top <= 0.0] = 1.0
-            beta /= top
-        with np.errstate(divide="ignore"):
-            log_beta = np.log(beta)
-        for i in np.flatnonzero(~ok):  # a message underflowed: the log-domain fallback
-            window = self._log_b[Pc[i], (tc[i] - L + 1 + np.arange(L)) % R]
-            log_beta[i] = kernels.backward_window(self._log_A, window)
-        return log_beta
+            cand = self._delta[P][:, :, None] + self._log_A[None]
+            arg = cand.argmax(axis=1)
+            v = np.take_along_axis(cand, arg[:, None, :], axis=1)[:, 0] + b
+            if fresh.any():
+                v[fresh] = self._log_pi + b[fresh]
+                arg[fresh] = 0
+            v -= v.max(axis=1, keepdims=True)
+            self._delta[P] = v
+            self._psi[P, pos] = arg
+            done = t >= L
+            if not done.any():
+                continue
+            Pc, tc = P[done], t[done]
+            s = v[done].argmax(axis=1)
+            for k in range(L):
+                s = self._psi[Pc, (tc - k) % R, s]
+            self._push_visual(Pc, self._means[Pc, (tc - L) % R, s])
 
     def _decode_flush(self, slot: int) -> None:
         """The remaining pending frames of one ending stream (as the decoders' flush)."""

@@ -312,20 +312,26 @@ def choose_frame_period(sample_rate: int, fap_rate: float, *, default_rate: floa
 
 def quantise_faps(values: np.ndarray, steps: Sequence[int]) -> np.ndarray:
     """FAP values ``(n_frames, n_faps)`` in FAPU → int32 steps, ``q = floor(v / step + 0.5)``."""
+    rows = _float_rows(values, len(steps))
+    return np.array(_quantise_rows(rows, steps), dtype=np.int32).reshape(len(rows), len(steps))
+
+
+def _float_rows(values: np.ndarray, n_faps: int) -> list[list[float]]:
+    """``(n_frames, n_faps)`` FAP values as Python lists, after checking the shape."""
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 2:
         raise InputError(f"FAP values must be (n_frames, n_faps), got shape {v.shape}")
-    return np.array(_quantise_rows(v.tolist(), steps), dtype=np.int32).reshape(v.shape)
+    if v.shape[1] != n_faps:
+        raise InputError(f"got {v.shape[1]} FAPs per frame, expected {n_faps}")
+    return v.tolist()
 
 
 def _quantise_rows(rows: list[list[float]], steps: Sequence[int]) -> list[list[int]]:
-    """:func:`quantise_faps` on Python lists: the encoder's per-message path (a frame or a few per message,
-    where a dozen numpy calls would cost more than the arithmetic). Same float64 operations as numpy."""
+    """:func:`quantise_faps` on rows of ``len(steps)`` values: the encoder's per-message path (a frame or a few
+    per message, where a dozen numpy calls would cost more than the arithmetic). Same float64 operations as numpy."""
     steps = [float(x) for x in steps]
     out = []
     for t, row in enumerate(rows):
-        if len(row) != len(steps):
-            raise InputError(f"got {len(row)} FAPs per frame, expected {len(steps)}")
         q_row = []
         for f, (x, step) in enumerate(zip(row, steps)):
             if not math.isfinite(x):
@@ -529,10 +535,8 @@ class FapEncoder:
 
     def encode(self, values: np.ndarray) -> pb.FapFrames:
         """Frames ``(n_frames, n_faps)`` in FAPU (the next ones of the stream) → one FapFrames message."""
-        v = np.asarray(values, dtype=np.float64)
-        if v.ndim != 2:
-            raise InputError(f"FAP values must be (n_frames, n_faps), got shape {v.shape}")
-        return self._encode_rows(_quantise_rows(v.tolist(), self.format.quant_steps), v.shape[1])
+        steps = self.format.quant_steps
+        return self._encode_rows(_quantise_rows(_float_rows(values, len(steps)), steps), len(steps))
 
     def encode_quantised(self, q: np.ndarray) -> pb.FapFrames:
         q = np.asarray(q)
@@ -541,8 +545,7 @@ class FapEncoder:
         return self._encode_rows(q.astype(np.int64).tolist(), q.shape[1])
 
     def _encode_rows(self, rows: list[list[int]], n_faps: int) -> pb.FapFrames:
-        if n_faps != self.format.n_faps:
-            raise InputError(f"FAP frames must be (n_frames, {self.format.n_faps}), got {n_faps} FAPs per frame")
+        """Rows already checked against the format (by ``encode`` / ``encode_quantised``)."""
         interval = self.format.keyframe_interval
         key = (self._previous is None or interval == 0
                or self.next_frame - (self._last_key or 0) >= interval)
