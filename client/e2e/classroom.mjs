@@ -6,7 +6,7 @@
 // in B is speech and is still in her silences; the speaking indicator follows; mute and leave reach B.
 // Prints one JSON line; exit code 1 on any failure.
 import { join } from 'node:path';
-import { checkMotion, launch, openPage, pageSampler, parseArgs, pixelLag, recordFrames, savePng, summarise } from './lib.mjs';
+import { checkMotion, checkPixelLag, launch, openPage, pageSampler, parseArgs, recordFrames, savePng, summarise } from './lib.mjs';
 
 const args = parseArgs();
 const { base, speech, silence, shots } = args;
@@ -56,7 +56,7 @@ try {
     return { d: okd ? Math.round(d * 1000) / 1000 : null, state: dr.state, aud: dr.audible, indicator: p.speaking,
              speech: okd && mx(d - 0.03, d + 0.03) > -35, silence: okd && d + 0.4 < lv.end && mx(d - 0.4, d + 0.4) < -60 };
   }`;
-  await pageB.evaluate(recordFrames, { jitterExpr: `() => window.__classroom.stream(${adaId}).jitter`, k: 1 });
+  await pageB.evaluate(recordFrames, { jitterExpr: `() => window.__classroom.stream(${adaId}).jitter` });
   const sampled = await pageB.evaluate(pageSampler, {
     durationMs: seconds * 1000, intervalMs: 40, canvasSel: `#tile-${adaId} canvas`,
     boxExpr: `() => window.__classroom.tile(${adaId}).face.mouthBox()`, probeExpr: probe, keepBest: Boolean(shots),
@@ -66,10 +66,9 @@ try {
   const ind = sampled.samples.map((s) => s.indicator);
   result.indicator = { on: ind.filter(Boolean).length, off: ind.filter((x) => !x).length };
   ok(result.indicator.on > 3 && result.indicator.off > 3, `speaking indicator for Ada never changed (on ${result.indicator.on}, off ${result.indicator.off})`);
-  result.pixelLag = pixelLag(sampled.samples, await pageB.evaluate(() => window.__fapLog));
-  if (ok(result.pixelLag.r > 0.5, `Ada's pixels in B do not follow her FAP track (best r ${result.pixelLag.r?.toFixed(2)})`)) {
-    ok(Math.abs(result.pixelLag.lagMs) <= 20, `pixel A/V lag of Ada in B ${result.pixelLag.lagMs.toFixed(1)} ms exceeds 20 ms`);
-  }
+  const pixel = checkPixelLag(sampled.samples, await pageB.evaluate(() => window.__fapLog), 'Ada in B');
+  result.pixelLag = pixel.lag;
+  failures.push(...pixel.fail);
   result.ada = await pageB.evaluate((id) => window.__classroom.participants().find((p) => p.id === id), adaId);
   result.offsetMs = await pageB.evaluate((id) => window.__classroom.offsets(id), adaId);
   ok(result.offsetMs && result.offsetMs.n > 30, `A/V offset: only ${result.offsetMs?.n} frames measured`);

@@ -1,8 +1,10 @@
 // Shared pieces of the real-browser tests (driven by tests/test_browser_*.py against a real server):
 // Debian's Chromium through playwright-core (never a downloaded browser), a fake microphone from a WAV file,
 // console-error collection, and an in-page sampler of the mouth region's pixels.
-import { existsSync } from 'node:fs';
+import { existsSync, writeFileSync } from 'node:fs';
 import { chromium } from 'playwright-core';
+
+import { pixelLag } from './pixelLag.mjs';
 
 export const CHROMIUM = process.env.CHROMIUM_PATH ?? '/usr/bin/chromium';
 
@@ -140,51 +142,33 @@ export async function savePng(dataUrl, path) {
 }
 
 /**
- * Runs in the page: record every FAP frame pushed into `jitterExpr`'s buffer as [audio time, value of FAP #k]
+ * Runs in the page: record every FAP frame pushed into `jitterExpr`'s buffer as [audio time, FAP values]
  * (a wrapper around push on that instance; the page is not changed). Read back with `window.__fapLog`.
  */
-export function recordFrames({ jitterExpr, k }) {
+export function recordFrames({ jitterExpr }) {
   const jb = new Function(`return (${jitterExpr})`)()();
   window.__fapLog = [];
   const push = jb.push.bind(jb);
-  jb.push = (t, values, offset = 0) => { window.__fapLog.push([t, values[offset + k]]); return push(t, values, offset); };
+  jb.push = (t, values, offset = 0) => {
+    window.__fapLog.push([t, Array.from(values.slice(offset, offset + jb.nFaps))]);
+    return push(t, values, offset);
+  };
   return true;
 }
 
+
 /**
- * A/V lag seen in pixels: the lag L (ms) that best aligns the rendered mouth (`dark`: how dark the mouth region
- * is, i.e. how much cavity shows) with the
- * FAP track at the audio time audible when that frame is shown (`aud`, s) minus L — Pearson r over lags
- * -maxMs..maxMs in 5 ms steps, parabolic refinement at the peak. L > 0: the face shows audio from L ms ago.
+ * The pixel A/V lag of `label`'s face and its checks (failures: empty = pass): the pixels follow the FAP track
+ * (r > 0.9), |lag| <= 20 ms, and, as a check on the estimator, the same frames 60 ms later measure -60 ± 10 ms.
+ * With E2E_DUMP=path the raw samples and frames are written there (to re-run the estimator offline).
  */
-export function pixelLag(samples, frames, maxMs = 200) {
-  const f = [...frames].sort((a, b) => a[0] - b[0]);
-  const at = (t) => {
-    if (!f.length || t < f[0][0] || t > f[f.length - 1][0]) return NaN;
-    let lo = 0, hi = f.length - 1;
-    while (hi - lo > 1) { const mid = (lo + hi) >> 1; if (f[mid][0] <= t) lo = mid; else hi = mid; }
-    const [ta, va] = f[lo], [tb, vb] = f[hi];
-    return tb > ta ? va + ((t - ta) / (tb - ta)) * (vb - va) : va;
-  };
-  const use = samples.filter((s) => Number.isFinite(s.aud) && s.state === 'interpolated');
-  const corr = (L) => {
-    const xs = [], ys = [];
-    for (const s of use) { const v = at(s.aud - L / 1000); if (Number.isFinite(v)) { xs.push(s.dark); ys.push(Math.abs(v)); } }
-    const n = xs.length;
-    if (n < 20) return NaN;
-    const mx = xs.reduce((a, b) => a + b) / n, my = ys.reduce((a, b) => a + b) / n;
-    let sxy = 0, sxx = 0, syy = 0;
-    for (let i = 0; i < n; i++) { sxy += (xs[i] - mx) * (ys[i] - my); sxx += (xs[i] - mx) ** 2; syy += (ys[i] - my) ** 2; }
-    return sxy / Math.sqrt(sxx * syy);
-  };
-  let best = -Infinity, bestL = NaN;
-  const rs = [];
-  for (let L = -maxMs; L <= maxMs; L += 5) { const r = corr(L); rs.push(r); if (r > best) { best = r; bestL = L; } }
-  let lag = bestL;
-  const i = rs.indexOf(best);
-  if (i > 0 && i < rs.length - 1) {
-    const a = rs[i - 1], c = rs[i + 1], d = a - 2 * best + c;
-    if (d < 0) lag = bestL + 2.5 * (a - c) / d;
-  }
-  return { lagMs: lag, r: best, rAtZero: corr(0), n: use.length };
+export function checkPixelLag(samples, fapLog, label) {
+  if (process.env.E2E_DUMP) writeFileSync(process.env.E2E_DUMP, JSON.stringify({ samples, fapLog }));
+  const lag = pixelLag(samples, fapLog);
+  lag.shifted60 = pixelLag(samples, fapLog.map(([t, v]) => [t + 0.06, v])).lagMs;
+  const fail = [];
+  if (!(Math.abs(lag.shifted60 + 60) <= 10)) fail.push(`pixel lag estimator does not recover a 60 ms shift for ${label} (got ${lag.shifted60})`);
+  if (!(lag.r > 0.9)) fail.push(`${label}: pixels do not follow the FAP track (best r ${lag.r?.toFixed(3)})`);
+  else if (!(Math.abs(lag.lagMs) <= 20)) fail.push(`pixel A/V lag of ${label} ${lag.lagMs.toFixed(1)} ms exceeds 20 ms`);
+  return { lag, fail };
 }

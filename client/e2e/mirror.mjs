@@ -5,7 +5,7 @@
 // speech and stay still while it is silence. Phase 2 (the same WAV through the file picker, played back in
 // sync): the same pixel checks, and the A/V offset between when the face shows audio time t and when t is
 // audible (AudioContext output timestamp). Prints one JSON line; exit code 1 on any failure.
-import { checkMotion, launch, openPage, pageCrop, pageSampler, parseArgs, pixelLag, recordFrames, savePng, summarise } from './lib.mjs';
+import { checkMotion, checkPixelLag, launch, openPage, pageCrop, pageSampler, parseArgs, recordFrames, savePng, summarise } from './lib.mjs';
 import { join } from 'node:path';
 
 const args = parseArgs();
@@ -56,20 +56,15 @@ try {
   // ── phase 2: the WAV file, played back in sync with the face ──
   await page.setInputFiles('#wav', wav);
   await page.waitForFunction(() => window.__mouthpiece.mode() === 'wav', null, { timeout: 60000 });
-  await page.evaluate(recordFrames, { jitterExpr: '() => window.__mouthpiece.client().jitter', k: 1 }); // FAP 52 (jaw/lower lip)
+  await page.evaluate(recordFrames, { jitterExpr: '() => window.__mouthpiece.client().jitter' });
   const wavMs = 1000 * (wavSeconds || 7) + 800;
   const played = await page.evaluate(pageSampler, { durationMs: wavMs, intervalMs: 40, canvasSel: '#face', boxExpr: BOX, probeExpr: PROBE, keepBest: Boolean(shots) });
   result.wav = summarise(played.samples);
   failures.push(...checkMotion(result.wav, 'wav'));
   const fapLog = await page.evaluate(() => window.__fapLog);
-  result.pixelLag = pixelLag(played.samples, fapLog);
-  // the estimator must see a known offset: the same frames 60 ms later must measure as -60 ms.
-  // Pixels are sampled every 40 ms, so on a loaded machine (late samples) its resolution is about
-  // half a sampling interval: allow 25 ms.
-  result.pixelLag.shifted60 = pixelLag(played.samples, fapLog.map(([t, v]) => [t + 0.06, v])).lagMs;
-  if (!(Math.abs(result.pixelLag.shifted60 + 60) <= 25)) failures.push(`pixel lag estimator does not recover a 60 ms shift (got ${result.pixelLag.shifted60})`);
-  if (!(result.pixelLag.r > 0.5)) failures.push(`pixels do not follow the FAP track (best r ${result.pixelLag.r?.toFixed(2)})`);
-  else if (!(Math.abs(result.pixelLag.lagMs) <= 20)) failures.push(`pixel A/V lag ${result.pixelLag.lagMs.toFixed(1)} ms exceeds 20 ms`);
+  const pixel = checkPixelLag(played.samples, fapLog, 'the mirror face');
+  result.pixelLag = pixel.lag;
+  failures.push(...pixel.fail);
   const off = await page.evaluate(() => window.__mouthpiece.offsets());
   const { values, ...stats } = off;
   result.offsetMs = stats;
