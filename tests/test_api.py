@@ -7,9 +7,11 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -17,6 +19,7 @@ import httpx
 import pytest
 from pydantic import ValidationError
 
+from mouthpiece.api.registry import STALE_UPLOAD_S
 from mouthpiece.api.settings import Settings
 from test_api_support import REPO, TOKEN, LiveServer, auth, cached_bundle, make_settings
 
@@ -204,13 +207,70 @@ def test_models_survive_restart(tmp_path, bundle, default_bundle):
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.http, timeout=60) as c:
         assert upload(c, bundle).status_code == 201
         before = c.get("/api/models/test-model").json()
-    # an interrupted upload and an interrupted swap, as a crash would leave them
-    (tmp_path / "models" / ".incoming" / "dead.upload").write_bytes(b"half a bundle")
+    # an upload a crashed process left long ago, and one another live process is receiving right now
+    incoming_dir = tmp_path / "models" / ".incoming"
+    (incoming_dir / "dead.upload").write_bytes(b"half a bundle")
+    stale = time.time() - STALE_UPLOAD_S - 60
+    os.utime(incoming_dir / "dead.upload", (stale, stale))
+    (incoming_dir / "live.upload").write_bytes(b"a bundle still arriving")
     with LiveServer(settings) as srv, httpx.Client(base_url=srv.http, timeout=60) as c:
         assert [m["id"] for m in c.get("/api/models").json()["models"]] == ["default-test", "test-model"]
         assert c.get("/api/models/test-model").json() == before
         assert c.get("/api/models/test-model/bundle").content == bundle.read_bytes()
-    assert not list((tmp_path / "models" / ".incoming").iterdir())
+    assert [p.name for p in incoming_dir.iterdir()] == ["live.upload"]
+
+
+def test_two_servers_sharing_a_data_dir_see_each_others_changes(tmp_path, bundle, default_bundle):
+    """The replicas of docker-compose.yml share one models volume: what one stores or deletes, the other sees."""
+    settings = make_settings(tmp_path, default_model_dir=default_bundle)
+    other = cached_bundle("test-model", name="Same id, other weights", seed=5)
+    assert other.read_bytes() != bundle.read_bytes()
+    with (LiveServer(settings) as a, LiveServer(settings) as b,
+          httpx.Client(base_url=a.http, timeout=60) as ca, httpx.Client(base_url=b.http, timeout=60) as cb):
+        assert cb.get("/api/models/test-model").status_code == 404  # and B has looked: its index is warm
+        assert upload(ca, bundle).status_code == 201
+        assert [m["id"] for m in cb.get("/api/models").json()["models"]] == ["default-test", "test-model"]
+        assert cb.get("/api/models/test-model/bundle").content == bundle.read_bytes()
+        expect_error(upload(cb, bundle), 409, "model_exists", "test-model")
+        assert upload(cb, other, replace="true").status_code == 201  # B replaces what A stored
+        assert ca.get("/api/models/test-model").json()["sha256"] == hashlib.sha256(other.read_bytes()).hexdigest()
+        assert ca.get("/api/models/test-model/bundle").content == other.read_bytes()
+        assert ca.delete("/api/models/test-model", headers=auth()).status_code == 200
+        expect_error(cb.get("/api/models/test-model"), 404, "unknown_model", "test-model")
+        expect_error(cb.delete("/api/models/test-model", headers=auth()), 404, "unknown_model")
+        assert cb.get("/healthz").json()["models"] == 1
+
+
+def test_start_does_not_undo_another_processs_swap(tmp_path, bundle):
+    """A trashed directory is restored only under its model's file lock, which a live swap holds."""
+    import asyncio
+    import fcntl
+    import threading
+
+    from mouthpiece.api.registry import Registry
+
+    settings = make_settings(tmp_path)
+    with LiveServer(settings) as srv, httpx.Client(base_url=srv.http, timeout=60) as c:
+        assert upload(c, bundle).status_code == 201
+    models = tmp_path / "models"
+    staged = models / ".incoming" / "test-model.staged"
+    shutil.copytree(models / "test-model", staged)
+    lock = open(models / ".locks" / "test-model.lock", "a+b")
+    fcntl.flock(lock.fileno(), fcntl.LOCK_EX)  # "another process" is between its two renames
+    os.rename(models / "test-model", models / ".trash" / "test-model.0123abcd")
+    registry = Registry(models, max_bytes=1 << 24, max_uncompressed=1 << 26)
+    started = threading.Thread(target=lambda: asyncio.run(registry.start()))
+    started.start()
+    started.join(timeout=1.0)
+    assert started.is_alive()  # waiting for the lock, not restoring under the other process's feet
+    os.rename(staged, models / "test-model")  # the other process finishes its swap...
+    fcntl.flock(lock.fileno(), fcntl.LOCK_UN)  # ...and releases the lock; its trash is still there
+    lock.close()
+    started.join(timeout=30)
+    assert not started.is_alive()
+    assert (models / "test-model" / "bundle").read_bytes() == bundle.read_bytes()
+    assert not list((models / ".trash").iterdir())  # the old copy went to the bin, not back into place
+    assert [i.id for i in registry.list()] == ["test-model"]
 
 
 def test_default_model_given_as_a_directory(tmp_path, default_bundle):

@@ -15,6 +15,11 @@ first. A failed or interrupted upload leaves nothing under ``models/{id}``; ``st
 lock (within the process) and a file lock (across processes) make concurrent uploads and deletes of the
 same id safe; different ids proceed in parallel.
 
+Several processes may share ``data_dir`` (the server replicas of docker-compose.yml): every read
+(:meth:`Registry.list`, :meth:`Registry.resolve`, an upload's or delete's existence check) first
+:meth:`Registry.refresh` es the index from the directory, so a model stored or deleted by one replica is seen by
+all; start-up recovery leaves other processes' live uploads and swaps alone.
+
 Loaded bundles are cached and shared read-only by every session that uses them. The registry raises
 domain errors only (``UnknownModelError``, ``ModelExistsError``, ``ProtectedModelError``,
 ``InvalidModelIdError``); the API layer maps them to statuses.
@@ -32,6 +37,7 @@ import logging
 import os
 import re
 import shutil
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -45,6 +51,8 @@ log = logging.getLogger("mouthpiece.api.registry")
 MODEL_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 BUNDLE_FILE = "bundle"
 META_FILE = "meta.json"
+STALE_UPLOAD_S = 900.0
+"""An entry of ``.incoming`` untouched this long (s) belongs to a dead process; younger ones may be live."""
 
 
 class UnknownModelError(MouthpieceError, LookupError):
@@ -155,6 +163,7 @@ class _Entry:
     path: Path                     # the bundle file (or directory, for a default model given as one)
     bundle: Any | None = None      # cached loaded Bundle, shared read-only
     model: Any | None = None       # cached SynthesisModel prepared from it, shared read-only
+    inode: int | None = None       # of models/{id}/ when read (None: the default model)
 
 
 class Registry:
@@ -168,6 +177,7 @@ class Registry:
         self._loader = loader
         self._entries: dict[str, _Entry] = {}
         self._locks: dict[str, asyncio.Lock] = {}
+        self._shadowed: set[str] = set()  # stored ids hidden by the default model (warned once)
         self.default_id: str | None = None
 
     # ── set-up ──
@@ -191,41 +201,83 @@ class Registry:
 
     async def start(self) -> None:
         """Create the directories, recover from an interrupted swap, and index the stored models."""
-        await asyncio.to_thread(self._scan)
+        await asyncio.to_thread(self._recover)
+        await asyncio.to_thread(self.refresh)
+        log.info("registry ready", extra={"fields": {"models": sorted(self._entries), "dir": str(self.models_dir)}})
 
-    def _scan(self) -> None:
+    def _recover(self) -> None:
+        """Undo what a process that died mid-write left behind, without disturbing live writers of other
+        processes sharing ``data_dir``: only uploads untouched for ``STALE_UPLOAD_S`` are removed, and a
+        trashed directory is restored under its model's file lock (a live swap holds it)."""
         for d in (self.models_dir, self.incoming_dir, self._trash_dir, self._locks_dir):
             d.mkdir(parents=True, exist_ok=True)
+        now = time.time()
         for p in self.incoming_dir.iterdir():
+            try:
+                if now - p.lstat().st_mtime < STALE_UPLOAD_S:
+                    continue  # perhaps another process's upload in progress
+            except FileNotFoundError:
+                continue
             log.info("removing an unfinished upload %s", p.name)
-            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
         for p in self._trash_dir.iterdir():
             model_id = p.name.rsplit(".", 1)[0]
-            target = self.models_dir / model_id
-            if (not p.name.endswith(".deleted") and MODEL_ID_RE.fullmatch(model_id) and not target.exists()
-                    and (p / META_FILE).is_file()):
-                log.warning("restoring model %s: its replacement was interrupted", model_id)
-                os.rename(p, target)
-            else:
+            if p.name.endswith(".deleted") or not MODEL_ID_RE.fullmatch(model_id):
                 shutil.rmtree(p, ignore_errors=True)
-        for d in sorted(self.models_dir.iterdir()):
-            if d.name.startswith(".") or not d.is_dir():
                 continue
-            try:
-                info = ModelInfo.from_json(json.loads((d / META_FILE).read_text()))
-                bundle_path = d / BUNDLE_FILE
-                size = bundle_path.stat().st_size
-                if info.id != d.name or size != info.size_bytes:
-                    raise ValueError(f"meta.json says id {info.id!r}, {info.size_bytes} bytes; the directory is "
-                                     f"{d.name!r} with a {size}-byte bundle")
-            except (OSError, ValueError, KeyError, TypeError) as exc:
-                log.error("skipping stored model directory %s: %s", d, exc)
+            with self._file_lock(model_id):
+                if not p.exists():
+                    continue  # the swap finished meanwhile
+                target = self.models_dir / model_id
+                if not target.exists() and (p / META_FILE).is_file():
+                    log.warning("restoring model %s: its replacement was interrupted", model_id)
+                    os.rename(p, target)
+                else:
+                    shutil.rmtree(p, ignore_errors=True)
+
+    def refresh(self) -> None:
+        """Bring the index up to date with the disk, where other processes sharing ``data_dir`` (the
+        replicas of docker-compose.yml) store and delete models too. One ``scandir`` when nothing changed;
+        a model directory is (re)read only when it is new or was replaced (a new inode: every store renames
+        a freshly staged directory into place). Cached bundles of unchanged models are kept."""
+        try:
+            listing = {e.name: e.inode() for e in os.scandir(self.models_dir)
+                       if not e.name.startswith(".") and e.is_dir(follow_symlinks=False)}
+        except FileNotFoundError:
+            listing = {}
+        entries = {mid: e for mid, e in self._entries.items() if e.info.default}
+        for name, inode in sorted(listing.items()):
+            if name in entries:
+                if name not in self._shadowed:
+                    self._shadowed.add(name)
+                    log.warning("stored model %s has the default model's id; the default wins", name)
                 continue
-            if self.default_id == info.id:
-                log.warning("stored model %s has the default model's id; the default wins", info.id)
+            known = self._entries.get(name)
+            if known is not None and known.inode == inode:
+                entries[name] = known
                 continue
-            self._entries[info.id] = _Entry(info, bundle_path)
-        log.info("registry ready", extra={"fields": {"models": sorted(self._entries), "dir": str(self.models_dir)}})
+            entry = self._read_stored(self.models_dir / name, inode)
+            if entry is not None:
+                entries[name] = entry
+        changed = entries.keys() != self._entries.keys() or any(e is not self._entries[k] for k, e in entries.items())
+        if changed:  # in place: callers may hold the dict (``self._entries[self.resolve(i)]``)
+            self._entries.clear()
+            self._entries.update(entries)
+
+    def _read_stored(self, d: Path, inode: int) -> _Entry | None:
+        try:
+            info = ModelInfo.from_json(json.loads((d / META_FILE).read_text()))
+            bundle_path = d / BUNDLE_FILE
+            size = bundle_path.stat().st_size
+            if info.id != d.name or size != info.size_bytes:
+                raise ValueError(f"meta.json says id {info.id!r}, {info.size_bytes} bytes; the directory is "
+                                 f"{d.name!r} with a {size}-byte bundle")
+        except FileNotFoundError:
+            return None  # deleted (or replaced) by another process while we looked
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            log.error("skipping stored model directory %s: %s", d, exc)
+            return None
+        return _Entry(info, bundle_path, inode=inode)
 
     async def register_default(self, source: Path) -> ModelInfo:
         """Load the default model from a bundle file or directory (not copied into data_dir; a directory is
@@ -252,9 +304,11 @@ class Registry:
     # ── reading ──
 
     def list(self) -> list[ModelInfo]:
+        self.refresh()
         return sorted((e.info for e in self._entries.values()), key=lambda i: (not i.default, i.id))
 
     def __len__(self) -> int:
+        self.refresh()
         return len(self._entries)
 
     def resolve(self, model_id: str) -> str:
@@ -263,6 +317,7 @@ class Registry:
             if self.default_id is None:
                 raise UnknownModelError("no model id given and this server has no default model")
             return self.default_id
+        self.refresh()
         if model_id not in self._entries:
             known = ", ".join(sorted(self._entries)[:20]) or "none"
             raise UnknownModelError(f"no model with id {model_id[:80]!r} (registered: {known})")
@@ -326,6 +381,7 @@ class Registry:
         model_id = check_model_id(str(bundle.id))
         info = describe_bundle(bundle, size_bytes=size, sha256=sha256)
         async with self._lock(model_id):
+            self.refresh()
             if model_id == self.default_id:
                 raise ProtectedModelError(f"model id {model_id!r} is the server's default model; it cannot be "
                                           f"replaced by an upload (give your bundle another id)")
@@ -334,7 +390,7 @@ class Registry:
                                        f"(uploaded {self._entries[model_id].info.uploaded_at}); "
                                        f"use ?replace=true to replace it")
             path = await asyncio.to_thread(self._commit, upload, info, replace)
-            self._entries[model_id] = _Entry(info, path, bundle)
+            self._entries[model_id] = _Entry(info, path, bundle, inode=path.parent.stat().st_ino)
         log.info("model stored", extra={"fields": {"model": model_id, "bytes": size, "replace": replace}})
         return info
 
@@ -367,6 +423,7 @@ class Registry:
         if not model_id:
             raise UnknownModelError("no model id given")
         async with self._lock(model_id):
+            self.refresh()
             entry = self._entries.get(model_id)
             if entry is None:
                 raise UnknownModelError(f"no model with id {model_id!r}")
