@@ -13,6 +13,12 @@ and white tracker noise (sigma 3 FAPU), 60 s. Client → server: PCM16 16 kHz Au
 Nagle/delayed ACKs and 200 ms batching that is ~2-3 kbit/s more on a real network, the same for any
 payload coding), the one-off Hello/Ready.
 
+Measured on a live socket (``--live``, and ``tests/test_bandwidth.py`` with the same function): a real server
+(``mouthpiece.api.server``, the session engine: a pushed chunk yields its frames at once, so unpaced streaming
+gives the messages of real time) with the default model, a client streaming real speech through a TCP proxy
+that counts every byte of the WebSocket stream after Ready (FapFrames, End, close frame), with and without
+permessage-deflate (which browsers negotiate), at ``fap_batch_ms`` 0 (one message per frame) and 200.
+
 The "varint" column shows what the same deltas cost as `repeated sint32` (zigzag varints) instead of the
 Rice-coded `residuals` bit stream — the reason the schema uses the latter.
 """
@@ -128,6 +134,93 @@ def fap_stream_rate(values: np.ndarray, fps: float, batch_s: float, *, step: int
             "bps": 8 * total / seconds, "bps_varint": 8 * total_varint / seconds, "max_err": float(err)}
 
 
+class ByteCounter:
+    """A TCP proxy on loopback in front of ``port`` that counts the bytes in each direction."""
+
+    def __init__(self, port: int) -> None:
+        self.port, self.down, self.up = port, 0, 0
+
+    async def __aenter__(self) -> int:
+        import asyncio
+
+        async def pipe(reader, writer, direction: str) -> None:
+            try:
+                while data := await reader.read(65536):
+                    setattr(self, direction, getattr(self, direction) + len(data))
+                    writer.write(data)
+                    await writer.drain()
+            finally:
+                writer.close()
+
+        async def handle(client_r, client_w) -> None:
+            server_r, server_w = await asyncio.open_connection("127.0.0.1", self.port)
+            await asyncio.gather(pipe(client_r, server_w, "up"), pipe(server_r, client_w, "down"),
+                                 return_exceptions=True)
+
+        self._server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        return self._server.sockets[0].getsockname()[1]
+
+    async def __aexit__(self, *exc) -> None:
+        self._server.close()
+
+
+async def measure_live(port: int, pcm16: np.ndarray, *, fap_rate: float = 25.0, chunk_s: float = 0.04,
+                       compression: str | None = None) -> dict[str, float]:
+    """Stream ``pcm16`` (int16 at 16 kHz) to the server on ``port``; bytes on the wire after Ready, per second
+    of audio, in each direction (WebSocket frames incl. headers; not TCP/IP)."""
+    from websockets.asyncio.client import connect
+
+    counter = ByteCounter(port)
+    async with counter as proxy_port:
+        async with connect(f"ws://127.0.0.1:{proxy_port}/ws/synthesize", compression=compression,
+                           max_size=None) as ws:
+            await ws.send(codec.encode_message(codec.hello(fap_rate=fap_rate)))
+            assert codec.decode_server_message(await ws.recv()).WhichOneof("message") == "ready"
+            down0, up0 = counter.down, counter.up
+            n = int(round(chunk_s * SR))
+            for seq, o in enumerate(range(0, len(pcm16), n)):
+                await ws.send(codec.encode_message(codec.audio_chunk(seq, pcm16[o:o + n])))
+            await ws.send(codec.encode_message(codec.end()))
+            kinds = [codec.decode_server_message(m).WhichOneof("message") async for m in ws]
+    seconds = len(pcm16) / SR
+    return {"down_bps": 8 * (counter.down - down0) / seconds, "up_bps": 8 * (counter.up - up0) / seconds,
+            "fap_msgs_per_s": kinds.count("faps") / seconds, "ended": kinds[-1:] == ["end"],
+            "deflate": ws.response.headers.get("Sec-WebSocket-Extensions", "").startswith("permessage-deflate")}
+
+
+def live_rates(seconds: float) -> None:
+    """The live-socket table: a real server per fap_batch_ms, real speech, with and without deflate."""
+    import asyncio
+    import subprocess
+    import sys
+    import tempfile
+
+    from _common import REPO, free_port, load_speech, wait_for_server
+
+    y, source = load_speech(seconds)
+    pcm = np.clip(np.rint(y * 32768.0), -32768, 32767).astype(np.int16)
+    print(f"\nLive socket: {source} ({len(pcm) / SR:.0f} s), default model, 25 fps requested, 40 ms chunks")
+    print(f"{'fap_batch_ms':>12} {'deflate':>8} {'FAP msg/s':>9} {'down bit/s':>11} {'up kbit/s':>10}  vs 1 kbit/s")
+    for batch_ms in (0, 200):
+        port, tmp = free_port(), Path(tempfile.mkdtemp())
+        log = tmp / "server.log"
+        env = {**__import__("os").environ, "MOUTHPIECE_ENGINE": "session", "MOUTHPIECE_FAP_BATCH_MS": str(batch_ms),
+               "MOUTHPIECE_DEV_MODE": "true", "MOUTHPIECE_DATA_DIR": str(tmp / "data"),
+               "MOUTHPIECE_DEFAULT_MODEL_DIR": str(REPO / "models" / "default")}
+        proc = subprocess.Popen([sys.executable, "-m", "mouthpiece.api.server", "--port", str(port)], env=env,
+                                stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+        try:
+            wait_for_server(proc, f"http://127.0.0.1:{port}/healthz", log)
+            for compression in (None, "deflate"):
+                r = asyncio.run(measure_live(port, pcm, compression=compression))
+                verdict = "ok" if r["down_bps"] <= TARGET_BPS else "over"
+                print(f"{batch_ms:>12} {('yes' if r['deflate'] else 'no'):>8} {r['fap_msgs_per_s']:>9.1f} "
+                      f"{r['down_bps']:>11.0f} {r['up_bps'] / 1000:>10.1f}  {verdict}")
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+
+
 def audio_rate(chunk_s: float, seconds: float = 10.0) -> dict[str, float]:
     n = int(round(chunk_s * SR))
     chunks = int(seconds / chunk_s)
@@ -144,6 +237,8 @@ def audio_rate(chunk_s: float, seconds: float = 10.0) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="length of the synthetic trajectory")
+    ap.add_argument("--live", action="store_true", help="also measure on a live server's socket")
+    ap.add_argument("--live-seconds", type=float, default=40.0, help="speech streamed per live measurement")
     args = ap.parse_args()
     rng = np.random.default_rng(2006)
 
@@ -185,6 +280,9 @@ def main() -> None:
         r = audio_rate(chunk)
         print(f"{chunk * 1000:>6.0f}ms {r['msgs_per_s']:>6.1f} {r['bytes_per_msg']:>8.1f} {r['Bps']:>9.0f} "
               f"{r['bps'] / 1000:>8.1f}")
+
+    if args.live:
+        live_rates(args.live_seconds)
 
     print("\nReferences (per stream)")
     for label, bps in (("PCM16 16 kHz, raw samples", 16000 * 16), ("paper: audio", 30_000 * 8),

@@ -253,6 +253,18 @@ def test_bad_input(server, case):
     expect_error(res, code, *fragments)
 
 
+def test_far_oversize_frame_is_refused_by_the_websocket_layer(server, pcm, default_bundle):
+    """Above 4 x max_message_bytes the protocol layer closes with 1009 (RFC 6455 Message Too Big) before the
+    frame is buffered for the app, so there is no Error message (proto/README.md); the server serves on."""
+    limit = 4 * server.settings.max_message_bytes
+    res = run(converse(server.ws, [codec.hello(), b"\x12" + b"\x00" * limit]))
+    assert res.close_code == 1009, (res.close_code, res.close_reason)
+    assert res.of("error") == []
+    good = run(converse(server.ws, [codec.hello(), *chunks(pcm, 1600), codec.end()]))
+    assert good.close_code == CloseCode.NORMAL
+    np.testing.assert_array_equal(decode_stream(good)[1], reference_frames(default_bundle, pcm, 1600)[0])
+
+
 def test_idle_timeout_before_hello_and_mid_stream(server):
     res = run(converse(server.ws, []))  # connects, sends nothing
     expect_error(res, codec.ErrorCode.IDLE_TIMEOUT, "no message from the client for 1.5 s")

@@ -1,0 +1,55 @@
+"""FAP bandwidth on a live server's socket (benchmarks/bandwidth.py's `measure_live`): every WebSocket byte after
+Ready, counted by a TCP proxy, for real speech through the default model at 25 fps.
+
+The protocol's target is <= 1 kbit/s for 4 FAPs at 25 fps including framing; it needs 200 ms batches
+(`fap_batch_ms`, proto/README.md). One message per frame (the default, for latency) costs about 3 kbit/s, of
+which most is framing; permessage-deflate, which browsers negotiate, takes a further third to a half off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+
+import numpy as np
+import pytest
+
+from test_api_support import REPO, LiveServer, make_settings, speech_samples
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bandwidth import TARGET_BPS, measure_live  # noqa: E402
+
+pytestmark = pytest.mark.timeout(240)
+SECONDS = 30.0
+
+
+@pytest.fixture(scope="module")
+def pcm() -> np.ndarray:
+    y = speech_samples("arctic_a0007.wav")
+    y = np.tile(y, int(np.ceil(SECONDS * 16000 / len(y))))[: int(SECONDS * 16000)]
+    return np.clip(np.rint(y * 32768.0), -32768, 32767).astype(np.int16)
+
+
+def live(tmp_path, pcm, batch_ms: float, compression: str | None) -> dict:
+    settings = make_settings(tmp_path, default_model_dir=REPO / "models" / "default", engine="session",
+                             fap_batch_ms=batch_ms)
+    with LiveServer(settings) as srv:
+        return asyncio.run(measure_live(srv.port, pcm, compression=compression))
+
+
+@pytest.mark.parametrize("compression", [None, "deflate"])
+def test_200_ms_batches_stay_under_1_kbit_per_second(tmp_path, pcm, compression):
+    r = live(tmp_path, pcm, 200, compression)
+    assert r["ended"] and r["deflate"] == (compression == "deflate")
+    assert r["fap_msgs_per_s"] == pytest.approx(5.0, abs=0.2)  # 25 fps in 5-frame messages
+    assert r["down_bps"] <= TARGET_BPS, r
+
+
+def test_one_message_per_frame_costs_framing_and_deflate_recovers_some(tmp_path, pcm):
+    plain, deflated = live(tmp_path / "a", pcm, 0, None), live(tmp_path / "b", pcm, 0, "deflate")
+    assert plain["fap_msgs_per_s"] == pytest.approx(25.0, abs=0.5)
+    # >= 2 bytes of WebSocket header + 2 of envelope + ~4 of FapFrames fields per message, whatever the values
+    assert 25 * 8 * 8 < plain["down_bps"] < 4 * TARGET_BPS, plain
+    assert deflated["down_bps"] < 0.85 * plain["down_bps"], (plain, deflated)
+    # audio up: PCM16 at 16 kHz is 256 kbit/s of samples; framing adds ~1 %, deflate saves a little on speech
+    assert 256_000 < plain["up_bps"] < 270_000 and deflated["up_bps"] < plain["up_bps"]
