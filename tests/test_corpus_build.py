@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mouthpiece.cli import build_parser, main
 from mouthpiece.corpus import list_corpus, load_observations
 from mouthpiece.errors import InputError
 from mouthpiece.faps import read_fap_csv
 from mouthpiece.features import FeatureConfig, load_audio
 from mouthpiece.video.corpus import add_corpus_parser, build_corpus, speaker_id
+from mouthpiece.video.ema import read_haskins
 from mouthpiece.video.mediapipe_tracker import capture_available
 
 from test_video_markers import FPS, H, W, lip_motion, render
@@ -48,13 +51,46 @@ def write_av(path: Path, frames: list[np.ndarray], audio: np.ndarray | None, sr:
                 container.mux(packet)
 
 
-def marker_clip(rng: np.random.Generator, n: int, *, hide: slice | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+def marker_recording(rng: np.random.Generator, n: int, *,
+                     hide: slice | None = None) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Frames of four rendered markers, a tone as the audio, and the markers' true centres (n, 4, 2)."""
     truth = lip_motion(n, rng)
     frames = [render(truth[k] if hide is None or not (hide.start <= k < hide.stop) else truth[k][:2], rng)
               for k in range(n)]
     t = np.arange(int(n / FPS * SR)) / SR
     audio = 0.3 * np.sin(2 * np.pi * 220 * t) * (0.5 + 0.5 * np.sin(2 * np.pi * 1.7 * t))
+    return frames, audio, truth
+
+
+def marker_clip(rng: np.random.Generator, n: int, *, hide: slice | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+    frames, audio, _ = marker_recording(rng, n, hide=hide)
     return frames, audio
+
+
+def video_frames(path: Path) -> int:
+    """Frames of a video as PyAV decodes them (independent of the corpus code)."""
+    import av
+
+    with av.open(str(path)) as container:
+        return sum(1 for _ in container.decode(video=0))
+
+
+def wav_seconds(path: Path) -> float:
+    y, sr = load_audio(path)
+    return len(y) / sr
+
+
+def fap_columns(path: Path, *fap_ids: int) -> np.ndarray:
+    """The columns of ``fap_ids`` of a written FAP file, (n, len(fap_ids))."""
+    _, values, ids = read_fap_csv(path)
+    return values[:, [ids.index(i) for i in fap_ids]]
+
+
+def closing_beyond_neutral(path: Path) -> np.ndarray:
+    """FAP 51 + FAP 52 per frame: the outer-lip gap's shrinking beyond the neutral's, in MNS
+    (both FAPs positive = lips towards each other), so <= 0 everywhere iff the neutral is the
+    most closed frame."""
+    return fap_columns(path, 51, 52).sum(axis=1)
 
 
 def test_marker_corpus_with_bad_input(tmp_path: Path, rng: np.random.Generator) -> None:
@@ -97,6 +133,21 @@ def test_marker_corpus_with_bad_input(tmp_path: Path, rng: np.random.Generator) 
         assert len(obs) > 50 and np.all(np.isfinite(obs.joint))
     saved = json.loads((out / "corpus.json").read_text())
     assert saved["utterances"] == 4 and len(saved["failures"]) == 3 and saved["frames_lost"] == 20
+    # the summary's figures, recomputed from the sources and the files written
+    seconds = sum(wav_seconds(w) for w in out.glob("*.wav"))
+    assert seconds == pytest.approx(3.0 + 2.0 + 1.6 + 1.6, abs=0.01)
+    assert saved["minutes"] == pytest.approx(seconds / 60, abs=5e-4)
+    assert saved["speakers"] == {"lab": pytest.approx(seconds / 60, abs=5e-4)}
+    read = {name: video_frames(src / name) for name in ("good.avi", "short_audio.avi", "lost.avi")}
+    assert saved["frames"] == sum(read.values())
+    p1, p2 = (json.loads((out / f"lab_lost.p{k}.json").read_text()) for k in (1, 2))
+    between_parts = round(p2["start_s"] * FPS) - round(p1["start_s"] * FPS) - p1["frames"]
+    assert saved["frames_lost"] == between_parts
+    assert saved["frames_tracked"] == sum(read.values()) - between_parts
+    rows = sum(len(read_fap_csv(csv)[0]) for csv in out.glob("*.fap.csv"))
+    cut_to_audio = read["short_audio.avi"] - round(wav_seconds(out / "lab_short_audio.wav") * FPS)
+    assert saved["frames_written"] == rows == saved["frames_tracked"] - cut_to_audio
+    assert f"{saved['frames_tracked']} tracked, 20 lost, {rows} written" in summary.format()
 
 
 def test_cli_parser_and_handler(tmp_path: Path, rng: np.random.Generator, capsys) -> None:
@@ -116,6 +167,81 @@ def test_cli_parser_and_handler(tmp_path: Path, rng: np.random.Generator, capsys
         parser.parse_args(["corpus", "build", "x", "-o", "y", "--neutral", "middle"])
     with pytest.raises(InputError, match="tracker must be"):
         build_corpus([tmp_path], tmp_path / "d", tracker="dlib")
+
+
+@pytest.fixture(scope="module")
+def marker_lab(tmp_path_factory) -> tuple[Path, np.ndarray]:
+    """``lab/short.avi`` (30 frames) and ``lab/long.avi`` (75 frames, true centres returned)."""
+    rng = np.random.default_rng(20062)
+    lab = tmp_path_factory.mktemp("markers") / "lab"
+    lab.mkdir()
+    frames, audio, _ = marker_recording(rng, 30)
+    write_av(lab / "short.avi", frames, audio)
+    frames, audio, truth = marker_recording(rng, 75)
+    write_av(lab / "long.avi", frames, audio)
+    return lab, truth
+
+
+def test_marker_neutral_is_the_first_frame_by_default(marker_lab, tmp_path: Path) -> None:
+    lab, _ = marker_lab
+    build_corpus([lab / "long.avi"], tmp_path, tracker="markers", sync="off")
+    assert json.loads((tmp_path / "lab_long.json").read_text())["neutral_frame"] == 0
+    faps = read_fap_csv(tmp_path / "lab_long.fap.csv")[1]
+    assert np.all(faps[0] == 0.0) and np.abs(faps[1:]).max(axis=1).min() > 0
+
+
+def test_marker_neutral_chosen_frame_and_most_closed(marker_lab, tmp_path: Path) -> None:
+    lab, truth = marker_lab
+    build_corpus([lab / "long.avi"], tmp_path / "chosen", tracker="markers", sync="off", neutral=7)
+    assert json.loads((tmp_path / "chosen" / "lab_long.json").read_text())["neutral_frame"] == 7
+    faps = read_fap_csv(tmp_path / "chosen" / "lab_long.fap.csv")[1]
+    assert np.all(faps[7] == 0.0) and not np.all(faps[0] == 0.0)
+    build_corpus([lab / "long.avi"], tmp_path / "closed", tracker="markers", sync="off", neutral="most-closed")
+    k = json.loads((tmp_path / "closed" / "lab_long.json").read_text())["neutral_frame"]
+    assert np.all(closing_beyond_neutral(tmp_path / "closed" / "lab_long.fap.csv") <= 1e-3)
+    true_gap = truth[:, 1, 1] - truth[:, 0, 1]  # 8.2 y - 8.1 y, y down
+    assert true_gap[k] < true_gap.min() + 0.1 < np.median(true_gap)  # tracked within 0.1 px of the truth
+
+
+def test_marker_neutral_index_outside_one_clip_fails_only_that_clip(marker_lab, tmp_path: Path) -> None:
+    lab, _ = marker_lab
+    summary = build_corpus([lab], tmp_path, tracker="markers", sync="off", neutral=50)
+    assert summary.failures == [{"source": str((lab / "short.avi").resolve()),
+                                 "reason": "short.avi: neutral frame 50 is outside the recording's frames 0..29"}]
+    assert [u.name for u in summary.utterances] == ["lab_long"]
+    assert np.all(read_fap_csv(tmp_path / "lab_long.fap.csv")[1][50] == 0.0)
+    saved = json.loads((tmp_path / "corpus.json").read_text())
+    assert saved["utterances"] == 1 and saved["failures"] == summary.failures
+
+
+def test_corpus_build_command_through_main(marker_lab, tmp_path: Path, capsys) -> None:
+    lab, _ = marker_lab
+    out = tmp_path / "corpus"
+    assert main(["corpus", "build", str(lab), "-o", str(out), "--tracker", "markers", "--sync", "off"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "corpus.json", "lab_long.fap.csv", "lab_long.json", "lab_long.wav",
+        "lab_short.fap.csv", "lab_short.json", "lab_short.wav"]
+    assert json.loads((out / "corpus.json").read_text())["utterances"] == 2
+    assert len(read_fap_csv(out / "lab_short.fap.csv")[0]) == 30
+    printed = capsys.readouterr()
+    assert "2 utterances" in printed.out and f"summary written to {out / 'corpus.json'}" in printed.out
+    assert "long.avi: ok" in printed.err and "short.avi: ok" in printed.err
+    # nothing built: exit status 1, the summary still written with the reason
+    assert main(["corpus", "build", str(tmp_path / "nowhere"), "-o", str(tmp_path / "empty")]) == 1
+    assert json.loads((tmp_path / "empty" / "corpus.json").read_text())["failures"] == [
+        {"source": str(tmp_path / "nowhere"), "reason": "no such file or folder"}]
+    # a bad option value: a one-line error, exit status 2
+    assert main(["corpus", "build", str(lab), "-o", str(out), "--faps", "51,99"]) == 2
+    assert capsys.readouterr().err.startswith("mouthpiece corpus: error:")
+
+
+def test_corpus_command_says_what_is_missing_when_it_cannot_load(monkeypatch, capsys) -> None:
+    monkeypatch.setitem(sys.modules, "mouthpiece.video.corpus", None)  # as if the module could not be imported
+    assert main(["corpus", "build", "src", "-o", "out"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mouthpiece corpus: error: the corpus command cannot be loaded:")
+    assert "mouthpiece.video.corpus" in err
+    assert build_parser().parse_args(["export", "m", "-o", "x"]).command == "export"  # the others still work
 
 
 def test_speaker_ids_follow_the_data_naming() -> None:
@@ -139,7 +265,94 @@ def test_ema_corpus(shared_data: Path, tmp_path: Path) -> None:
     assert any("trimmed to the shorter" in w["warning"] for w in summary.warnings)  # MOCHA audio outlasts the coils
 
 
+HASKINS_F01 = Path("haskins") / "F01_B01_S01_R01_N.mat"
+
+
+def test_ema_neutral_first_by_default_chosen_frame_and_most_closed(shared_data: Path, tmp_path: Path) -> None:
+    source = shared_data / "ema" / HASKINS_F01
+    written = {}
+    for label, neutral in (("default", None), ("chosen", 100), ("closed", "most-closed")):
+        options = {} if neutral is None else {"neutral": neutral}
+        build_corpus([source], tmp_path / label, **options)
+        meta = json.loads((tmp_path / label / "haskins_F01_B01_S01_R01_N.json").read_text())
+        written[label] = meta["neutral_frame"], tmp_path / label / "haskins_F01_B01_S01_R01_N.fap.csv"
+    frame, csv = written["default"]
+    assert frame == 0 and np.all(read_fap_csv(csv)[1][0] == 0.0)
+    frame, csv = written["chosen"]
+    assert frame == 100 and np.all(read_fap_csv(csv)[1][100] == 0.0) and not np.all(read_fap_csv(csv)[1][0] == 0.0)
+    frame, csv = written["closed"]
+    coils = read_haskins(source).tracks
+    assert frame == int(np.argmin(coils["8.1"][:, 1] - coils["8.2"][:, 1]))  # lips' vertical gap, y up
+    assert np.all(closing_beyond_neutral(csv) <= 1e-3) and np.all(read_fap_csv(csv)[1][frame] == 0.0)
+
+
+def test_ema_neutral_index_outside_one_recording_fails_only_that_one(shared_data: Path, tmp_path: Path) -> None:
+    # F01 has 262 coil frames, M01 270, MOCHA fsew0_001 966
+    summary = build_corpus([shared_data / "ema"], tmp_path, neutral=265)
+    assert [(Path(f["source"]).name, f["reason"]) for f in summary.failures] == [
+        ("F01_B01_S01_R01_N.mat", "F01_B01_S01_R01_N.mat: neutral frame 265 is outside the recording's frames 0..261")]
+    assert sorted(u.name for u in summary.utterances) == ["haskins_M01_B01_S01_R01_N", "mocha_fsew0_001"]
+    assert json.loads((tmp_path / "corpus.json").read_text())["failures"] == summary.failures
+
+
 CAPTURE_OK, CAPTURE_WHY = capture_available()
+
+
+@pytest.fixture(scope="module")
+def landmark_cache(tmp_path_factory) -> Path:
+    """One MediaPipe landmark cache for this module's tests: each clip is tracked once."""
+    return tmp_path_factory.mktemp("landmarks")
+
+
+def mouth_closure_ratio(landmarks: np.ndarray) -> np.ndarray:
+    """Inner-lip gap |14 - 13| over mouth width |291 - 61| per frame, from raw 3-D landmarks (a
+    ratio of 3-D distances: the same in the picture as after frontalisation)."""
+    gap = np.linalg.norm(landmarks[:, 14] - landmarks[:, 13], axis=1)
+    return gap / np.linalg.norm(landmarks[:, 291] - landmarks[:, 61], axis=1)
+
+
+@pytest.mark.skipif(not CAPTURE_OK, reason=CAPTURE_WHY)
+def test_mediapipe_neutral_first_by_default_chosen_frame_and_most_closed(shared_data: Path, tmp_path: Path,
+                                                                         landmark_cache: Path) -> None:
+    source = shared_data / "av" / "grid" / "lwbsza.mpg"
+    metas, faps = {}, {}
+    for label, neutral in (("default", None), ("chosen", 30), ("closed", "most-closed")):
+        options = {} if neutral is None else {"neutral": neutral}
+        summary = build_corpus([source], tmp_path / label, sync="off", landmark_cache=landmark_cache, **options)
+        assert not summary.failures, summary.failures
+        metas[label] = json.loads((tmp_path / label / "grid_lwbsza.json").read_text())
+        faps[label] = read_fap_csv(tmp_path / label / "grid_lwbsza.fap.csv")[1]
+    with np.load(landmark_cache / "grid_lwbsza.npz") as cached:
+        raw = cached["landmarks"].astype(np.float64)
+    assert np.all(np.isfinite(raw[0]))  # a face in the first frame: the paper's neutral
+    assert metas["default"]["neutral_frame"] == 0 and metas["default"]["neutral_scope"] == "speaker"
+    assert metas["default"]["neutral_clip"] == "grid_lwbsza" and np.all(faps["default"][0] == 0.0)
+    assert metas["chosen"]["neutral_frame"] == 30 and metas["chosen"]["neutral_scope"] == "clip"
+    assert np.all(faps["chosen"][30] == 0.0) and not np.all(faps["chosen"][0] == 0.0)
+    closed = metas["closed"]["neutral_frame"]
+    ratio = mouth_closure_ratio(raw)
+    assert closed == int(np.argmin(ratio)) and ratio[closed] < 0.5 * np.median(ratio)
+    assert np.all(faps["closed"][closed] == 0.0)
+
+
+@pytest.mark.skipif(not CAPTURE_OK, reason=CAPTURE_WHY)
+def test_mediapipe_neutral_index_outside_one_clip_fails_only_that_clip(shared_data: Path, tmp_path: Path,
+                                                                        landmark_cache: Path) -> None:
+    grid, lrs2 = shared_data / "av" / "grid" / "lwbsza.mpg", shared_data / "av" / "lrs2" / "00001.mp4"  # 75, 120 frames
+    summary = build_corpus([grid, lrs2], tmp_path / "one", neutral=100, sync="off", landmark_cache=landmark_cache)
+    assert [(Path(f["source"]).name, f["reason"]) for f in summary.failures] == [
+        ("lwbsza.mpg", "lwbsza.mpg: neutral frame 100 is outside the recording's frames 0..74")]
+    assert [u.name for u in summary.utterances] == ["lrs2_00001"]
+    assert json.loads((tmp_path / "one" / "lrs2_00001.json").read_text())["neutral_frame"] == 100
+    assert np.all(read_fap_csv(tmp_path / "one" / "lrs2_00001.fap.csv")[1][100] == 0.0)
+    assert json.loads((tmp_path / "one" / "corpus.json").read_text())["failures"] == summary.failures
+    # every clip too short: each listed, and the summary still written
+    summary = build_corpus([grid, lrs2], tmp_path / "none", neutral=500, landmark_cache=landmark_cache)
+    assert not summary.utterances
+    assert [f["reason"] for f in summary.failures] == [
+        "lwbsza.mpg: neutral frame 500 is outside the recording's frames 0..74",
+        "00001.mp4: neutral frame 500 is outside the recording's frames 0..119"]
+    assert len(json.loads((tmp_path / "none" / "corpus.json").read_text())["failures"]) == 2
 
 
 @pytest.mark.skipif(not CAPTURE_OK, reason=CAPTURE_WHY)

@@ -32,6 +32,14 @@ def test_haskins_lip_coils(shared_data: Path, speaker: str) -> None:
     assert np.allclose(faps[:, 0] - (-faps[:, 1]), -opening / mns, atol=1e-6)
 
 
+def test_ema_faps_neutral_is_the_first_frame_unless_chosen(shared_data: Path) -> None:
+    rec = read_haskins(shared_data / "ema" / "haskins" / "F01_B01_S01_R01_N.mat")
+    first, chosen = ema_faps(rec), ema_faps(rec, neutral=120)
+    assert np.all(first[0] == 0.0) and np.all(chosen[120] == 0.0) and not np.all(chosen[0] == 0.0)
+    # the same motion against another rest position: the tracks differ by the neutral's offset
+    np.testing.assert_allclose(first - chosen, np.broadcast_to(first[120], first.shape), atol=1e-9)
+
+
 def test_mocha_lip_coils(shared_data: Path) -> None:
     rec = read_mocha(shared_data / "ema" / "mocha" / "fsew0_001.ema")
     assert rec.speaker == "fsew0" and rec.sr == 16000 and rec.rate == pytest.approx(500.0)

@@ -141,6 +141,43 @@ def test_speaker_neutral_is_shared_across_clips(rng: np.random.Generator) -> Non
     assert speaker_neutral(clips, "first") == (0, 0)
 
 
+def test_landmark_table_is_mpeg4s_lip_feature_points() -> None:
+    # MPEG-4 (ISO/IEC 14496-2 Annex C) feature points of the lips: 8.1 / 8.2 the outer lip's upper
+    # / lower midpoints, 2.2 / 2.3 the inner lip's; 8.3 the LEFT and 8.4 the RIGHT outer corner,
+    # left and right being the subject's own (8.3 is moved by FAP 53 stretch_l_cornerlip_o).
+    # MediaPipe's face mesh names sides from the subject too (263 is in FACEMESH_LEFT_EYE):
+    # 291 is the subject's left mouth corner, 61 the right one -- on an unmirrored picture the
+    # subject's left corner is on the image's right.
+    assert LANDMARK_POINTS["8.1"] == 0 and LANDMARK_POINTS["8.2"] == 17
+    assert LANDMARK_POINTS["8.3"] == 291 and LANDMARK_POINTS["8.4"] == 61
+    assert LANDMARK_POINTS["2.2"] == 13 and LANDMARK_POINTS["2.3"] == 14
+
+
+@needs_canonical
+def test_landmark_table_on_the_canonical_face_moves_the_named_faps() -> None:
+    face = canonical_face()  # cm, image axes: x to the image's right, y down
+    at = {name: face[i] for name, i in LANDMARK_POINTS.items()}
+    assert at["8.1"][1] < at["2.2"][1] < at["2.3"][1] < at["8.2"][1]  # top to bottom
+    assert at["8.4"][0] < 0 < at["8.3"][0] and np.sign(at["8.3"][0]) == np.sign(face[263, 0])  # 8.3: subject's left
+    points, fapu = neutral_of(face)
+    moved = np.repeat(face[None], 4, axis=0)
+    moved[1, 291, 0] += 0.3  # the subject's left corner outward: FAP 53 stretch_l_cornerlip_o > 0 alone
+    moved[2, 61, 0] -= 0.3  # the subject's right corner outward: FAP 54 stretch_r_cornerlip_o > 0 alone
+    moved[3, 0, 1] += 0.3  # the upper outer lip midpoint down: FAP 51 lower_t_midlip_o > 0 alone
+    faps = faps_against(moved, points, fapu, (51, 52, 53, 54))
+    assert np.all(faps[0] == 0.0)
+    for frame, column, unit in ((1, 2, fapu.mw), (2, 3, fapu.mw), (3, 0, fapu.mns)):
+        assert faps[frame, column] == pytest.approx(0.3 / unit), faps[frame]
+        assert np.all(np.delete(faps[frame], column) == 0.0), faps[frame]
+
+
+def test_neutral_is_the_first_frame_with_a_face_by_default(rng: np.random.Generator) -> None:
+    faces = rng.normal(size=(20, N_LANDMARKS, 3))
+    faces[:2] = np.nan  # no face in the first two frames
+    assert choose_neutral(faces) == 2
+    assert speaker_neutral([faces, rng.normal(size=(5, N_LANDMARKS, 3))]) == (0, 2)
+
+
 def test_neutral_choice(rng: np.random.Generator) -> None:
     faces = rng.normal(size=(40, N_LANDMARKS, 3))
     faces[:, LANDMARK_POINTS["8.3"], 0], faces[:, LANDMARK_POINTS["8.4"], 0] = 3.0, -3.0

@@ -256,8 +256,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     try:
         from .video.corpus import add_corpus_parser
-    except ImportError:
-        pass
+    except ImportError as exc:  # the other commands stay usable; `corpus` says what is missing
+        missing = f"the corpus command cannot be loaded: {exc}"
+
+        def corpus_unavailable(args: argparse.Namespace, message: str = missing) -> int:
+            raise MouthpieceError(message)
+
+        p = sub.add_parser("corpus", help=f"build a training corpus (unavailable: {exc})")
+        p.add_argument("arguments", nargs=argparse.REMAINDER)
+        p.set_defaults(func=corpus_unavailable)
     else:
         add_corpus_parser(sub)
 

@@ -9,9 +9,10 @@ layout the trainer reads (``mouthpiece.corpus``):
 * ``NAME.json`` -- ``{"speaker", "language", "style", "source", "fps", "fapu", "frames",
   "frames_lost", ...}``;
 
-and ``corpus.json``, the summary (speakers, minutes, frames tracked and lost, failures with
-their reasons).  Bad input never stops the build: a file with no face, no audio track, an
-unreadable file is listed as a failure with a clear message; an audio/video length mismatch is
+and ``corpus.json``, the summary (speakers, minutes, frames read / tracked / lost / written,
+failures with their reasons).  Bad input never stops the build: a file with no face, no audio
+track, an unreadable file, a neutral frame index outside a clip's frames is listed as a failure
+with a clear message naming the file; an audio/video length mismatch is
 trimmed to the shorter and reported; a face lost for longer than ``max_gap_s`` splits the
 utterance into its tracked parts (``NAME.p1``, ``NAME.p2``, ...), parts shorter than
 ``min_segment_s`` are dropped and counted as lost.
@@ -79,6 +80,12 @@ class CorpusSummary:
         return self.frames_total - self.frames_lost
 
     @property
+    def frames_written(self) -> int:
+        """Rows of the corpus's FAP files: tracked and interpolated frames, minus those cut by
+        trimming to the audio's length or by the A/V sync shift."""
+        return sum(u.frames for u in self.utterances)
+
+    @property
     def minutes(self) -> float:
         return sum(u.seconds for u in self.utterances) / 60.0
 
@@ -101,6 +108,7 @@ class CorpusSummary:
             "frames": self.frames_total,
             "frames_tracked": self.frames_tracked,
             "frames_lost": self.frames_lost,
+            "frames_written": self.frames_written,
             "failures": self.failures,
             "warnings": self.warnings,
             "items": [asdict(u) for u in self.utterances],
@@ -110,7 +118,8 @@ class CorpusSummary:
         lines = [
             f"corpus {self.out_dir}: {len(self.utterances)} utterances, {self.minutes:.2f} min, "
             f"{len(self.speakers)} speakers (video tracker: {self.tracker})",
-            f"frames: {self.frames_total} read, {self.frames_tracked} tracked, {self.frames_lost} lost",
+            (f"frames: {self.frames_total} read, {self.frames_tracked} tracked, {self.frames_lost} lost, "
+             f"{self.frames_written} written"),
             "speakers (minutes): " + ", ".join(f"{k} {v:.2f}" for k, v in self.speakers.items()),
         ]
         shifted = [u for u in self.utterances if u.sync_shift_s]
@@ -254,26 +263,45 @@ def _frontal_video(path: Path, max_gap_s: float, cache: Path | None) -> Frontal:
     return Frontal(path, front, align_audio(y, sr, audio_start, video_start), sr, raw.fps or info.fps)
 
 
-def _mediapipe_tracked(clips: Sequence[Frontal], fap_ids: Sequence[int] | None, neutral, scope: str) -> list[Tracked]:
-    """Phase 2: FAPs of one speaker's clips against the speaker's (or each clip's) neutral face."""
-    from .mediapipe_tracker import MARKERLESS_FAPS, choose_neutral, faps_against, neutral_of, speaker_neutral
+def check_neutral_index(path: Path, index: int, n_frames: int) -> None:
+    """An explicit neutral frame index must fall inside the recording's frames."""
+    if not 0 <= index < n_frames:
+        raise InputError(f"{path.name}: neutral frame {index} is outside the recording's frames 0..{n_frames - 1}")
+
+
+def _shared_neutral(clips: Sequence[Frontal], neutral, scope: str) -> tuple[int, int] | None:
+    """(clip, frame) of the neutral face all of a speaker's clips share, or None when each clip
+    uses its own (scope "clip", or an explicit frame index)."""
+    from .mediapipe_tracker import speaker_neutral
+
+    if scope != "speaker" or isinstance(neutral, int):
+        return None
+    return speaker_neutral([clip.front.aligned for clip in clips], neutral)
+
+
+def _own_neutral(clip: Frontal, neutral) -> int:
+    """Frame of a clip's own neutral face; an explicit index is checked against the clip's frames."""
+    from .mediapipe_tracker import choose_neutral
+
+    if isinstance(neutral, int):
+        check_neutral_index(clip.path, neutral, clip.front.frames)
+    return choose_neutral(clip.front.aligned, neutral)
+
+
+def _mediapipe_tracked(clip: Frontal, reference: Frontal, frame: int, fap_ids: Sequence[int] | None,
+                       scope: str) -> Tracked:
+    """Phase 2: FAPs of one clip against the neutral face at ``frame`` of ``reference`` (the
+    clip itself, or the speaker's clip holding the shared neutral)."""
+    from .mediapipe_tracker import MARKERLESS_FAPS, faps_against, neutral_of
 
     ids = tuple(fap_ids or MARKERLESS_FAPS)
-    if scope == "speaker" and not isinstance(neutral, int):
-        c, k = speaker_neutral([clip.front.aligned for clip in clips], neutral)
-        choices = [(c, k)] * len(clips)
-    else:
-        choices = [(i, choose_neutral(clip.front.aligned, neutral)) for i, clip in enumerate(clips)]
-    out = []
-    for clip, (c, k) in zip(clips, choices):
-        points, fapu = neutral_of(clips[c].front.aligned[k])
-        faps = faps_against(clip.front.aligned, points, fapu, ids)
-        meta = {"long_gaps": clip.front.long_gaps, "neutral_scope": scope if not isinstance(neutral, int) else "clip",
-                "neutral_clip": utterance_name(clips[c].path),
-                "frontal_residual_cm": round(float(np.nanmedian(clip.front.residual)), 3)}
-        out.append(Tracked(faps, ids, clip.fps, clip.audio, clip.sr, fapu, "cm", k,
-                           clip.front.frames, clip.front.frames_lost, meta))
-    return out
+    points, fapu = neutral_of(reference.front.aligned[frame])
+    faps = faps_against(clip.front.aligned, points, fapu, ids)
+    meta = {"long_gaps": clip.front.long_gaps, "neutral_scope": scope,
+            "neutral_clip": utterance_name(reference.path),
+            "frontal_residual_cm": round(float(np.nanmedian(clip.front.residual)), 3)}
+    return Tracked(faps, ids, clip.fps, clip.audio, clip.sr, fapu, "cm", frame,
+                   clip.front.frames, clip.front.frames_lost, meta)
 
 
 def _track_marker_video(path: Path, fap_ids: Sequence[int] | None, neutral, max_gap_s: float) -> Tracked:
@@ -308,14 +336,7 @@ def _track_markers(path: Path, fap_ids: tuple[int, ...], neutral, max_gap_s: flo
         raise InputError(f"{path}: no frame shows four markers")
     filled, long_gaps = fill_short_gaps(stacked, info.fps, max_gap_s)
     tracks = {p: filled[:, j] for j, p in enumerate(MARKER_POINTS)}
-    found = np.flatnonzero(np.all(np.isfinite(filled), axis=(1, 2)))
-    if neutral == "first":
-        index = int(found[0])
-    elif neutral == "most-closed":
-        gap = tracks["8.2"][:, 1] - tracks["8.1"][:, 1]
-        index = int(found[np.argmin(gap[found])])
-    else:
-        index = int(neutral)
+    index = _marker_neutral(path, tracks, neutral)
     fapu = marker_fapu(tracks, index)
     faps = fap_values(tracks, fapu, fap_ids, neutral=index, y_down=True)
     out = Tracked(faps, fap_ids, info.fps, y, sr, fapu, "px", index, len(lost), int(lost.sum()),
@@ -323,19 +344,35 @@ def _track_markers(path: Path, fap_ids: tuple[int, ...], neutral, max_gap_s: flo
     return out, (times[0] if times else 0.0)
 
 
+def _marker_neutral(path: Path, tracks: dict[str, np.ndarray], neutral) -> int:
+    """Neutral frame of marker tracks (y down): the first frame with all four markers, the one
+    with the smallest 8.1-8.2 gap, or an explicit index checked against the clip's frames."""
+    found = np.flatnonzero(np.all(np.isfinite(np.stack(list(tracks.values()), axis=1)), axis=(1, 2)))
+    if neutral == "first":
+        return int(found[0])
+    if neutral == "most-closed":
+        gap = tracks["8.2"][:, 1] - tracks["8.1"][:, 1]
+        return int(found[np.argmin(gap[found])])
+    check_neutral_index(path, int(neutral), len(tracks["8.1"]))
+    return int(neutral)
+
+
+def _ema_neutral(path: Path, tracks: dict[str, np.ndarray], neutral) -> int:
+    """Neutral frame of EMA coil tracks (y up): the first frame, the one with the smallest
+    8.1-8.2 gap, or an explicit index checked against the recording's frames."""
+    if neutral == "first":
+        return 0
+    if neutral == "most-closed":
+        return int(np.nanargmin(tracks["8.1"][:, 1] - tracks["8.2"][:, 1]))
+    check_neutral_index(path, int(neutral), len(tracks["8.1"]))
+    return int(neutral)
+
+
 def _track_ema(path: Path, fap_ids: Sequence[int] | None, neutral) -> Tracked:
     from .ema import EMA_FAPU, ema_faps, read_haskins, read_mocha
 
     rec = read_haskins(path) if path.suffix.lower() == ".mat" else read_mocha(path)
-    if neutral == "first":
-        index = 0
-    elif neutral == "most-closed":
-        gap = rec.tracks["8.1"][:, 1] - rec.tracks["8.2"][:, 1]
-        index = int(np.argmin(gap))
-    else:
-        index = int(neutral)
-        if not 0 <= index < rec.n_frames:
-            raise InputError(f"neutral frame {index} outside 0..{rec.n_frames - 1}")
+    index = _ema_neutral(path, rec.tracks, neutral)
     faps = ema_faps(rec, neutral=index)
     ids = rec.fap_ids
     if fap_ids is not None:
@@ -447,7 +484,8 @@ def build_corpus(
     tracker : "mediapipe" (markerless; needs .venv-capture) or "markers" (the paper's markers).
     fap_ids : FAPs to emit; default: all the tracker supports (MediaPipe 51 52 59 60 53 54 3 4 5,
         markers 51 52 59 60 53 54; EMA what its coils support).
-    neutral : "first" (paper), "most-closed", or a frame index.
+    neutral : "first" (paper; the default on every path), "most-closed", or a frame index (a
+        clip with fewer frames fails with a message naming it; the other clips are still built).
     sync : "auto" -- estimate each video's lip/audio lag and delay its FAP track by it when the
         estimate is confident (``mouthpiece.video.sync``); "off" -- keep the recorded timing.
         EMA is recorded in sync and never shifted.
@@ -509,12 +547,20 @@ def build_corpus(
             failed(i, path, exc)
             continue
         log(f"[{i}/{len(paths)}] {path.name}: {what} ({time.perf_counter() - started:.1f} s)")
-    for speaker, clips in pending.items():
-        tracked = _mediapipe_tracked(clips, fap_ids, neutral, neutral_scope)
-        for clip, one in zip(clips, tracked):
+    for clips in pending.values():
+        try:
+            shared = _shared_neutral(clips, neutral, neutral_scope)
+        except Exception as exc:  # noqa: BLE001 - the speaker's clips fail, the rest is still built
+            for clip in clips:
+                failed(paths.index(clip.path) + 1, clip.path, exc)
+            continue
+        for c, clip in enumerate(clips):
             try:
-                _write_recording(clip.path, one, out_dir, summary, source="video", **write)
-            except Exception as exc:  # noqa: BLE001
+                reference, frame = shared if shared is not None else (c, _own_neutral(clip, neutral))
+                tracked = _mediapipe_tracked(clip, clips[reference], frame, fap_ids,
+                                             "clip" if shared is None else "speaker")
+                _write_recording(clip.path, tracked, out_dir, summary, source="video", **write)
+            except Exception as exc:  # noqa: BLE001 - one bad clip must not stop the corpus
                 failed(paths.index(clip.path) + 1, clip.path, exc)
     (out_dir / "corpus.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n", encoding="utf-8")
     return summary

@@ -44,7 +44,10 @@ from .canonical import canonical_face
 WORKER = Path(__file__).with_name("_mediapipe_worker.py")
 N_LANDMARKS = 468
 
-# Landmark indices (MediaPipe face mesh topology).
+# Landmark indices (MediaPipe face mesh topology).  Left / right are the subject's own, in MPEG-4
+# (ISO/IEC 14496-2 Annex C: 8.3 "left corner of outer lip contour", moved by FAP 53
+# stretch_l_cornerlip_o) as in MediaPipe (263 belongs to FACEMESH_LEFT_EYE); in an unmirrored
+# picture the subject's left is the image's right (larger x).
 LANDMARK_POINTS: dict[str, int] = {
     "8.1": 0,  # upper outer lip midpoint
     "8.2": 17,  # lower outer lip midpoint
@@ -306,11 +309,12 @@ def frontalise_track(track: LandmarkTrack, *, max_gap_s: float = 0.2,
     return FrontalTrack(aligned, residual, np.asarray(track.times, float), track.fps, len(raw), frames_lost, long_gaps)
 
 
-def speaker_neutral(clips: Sequence[np.ndarray], neutral: NeutralChoice = "most-closed") -> tuple[int, int]:
+def speaker_neutral(clips: Sequence[np.ndarray], neutral: NeutralChoice = "first") -> tuple[int, int]:
     """(clip, frame) of a speaker's neutral face over all their frontalised clips.
 
-    "most-closed": the frame with the smallest inner-lip gap / mouth width over every clip;
-    "first": the first frame with a face of the first clip; an index: that frame of the first clip.
+    "first" (the paper's choice, the default as everywhere): the first frame with a face of the
+    first clip; "most-closed": the frame with the smallest inner-lip gap / mouth width over every
+    clip; an index: that frame of the first clip.
     """
     if not clips:
         raise InputError("no clips to choose a neutral face from")
