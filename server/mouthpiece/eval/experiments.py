@@ -186,15 +186,19 @@ def trainable(segments: Sequence[Observations], config: ExperimentConfig) -> boo
 def pooled_speaker_cv(speakers: dict[str, list[Observations]], config: ExperimentConfig, systems=("hmm",)) -> dict:
     """Speaker-dependent held-out figures pooled over speakers: mean of per-speaker metrics.
 
-    Speakers with too little data for the number of states are left out (and counted)."""
-    usable = [segs for segs in speakers.values() if trainable(segs, config)]
+    Speakers with too little data for the number of states are left out (and counted); each
+    system's ``per_speaker`` holds the figures the means are taken over."""
+    usable = {name: segs for name, segs in speakers.items() if trainable(segs, config)}
     if not usable:
-        return {s: {"nmse": float("nan"), "r": float("nan"), "paper_mse": float("nan"), "speakers": 0} for s in systems}
-    per = [cross_validate(segs, config, systems) for segs in usable]
+        nan = float("nan")
+        return {s: {"nmse": nan, "r": nan, "paper_mse": nan, "speakers": 0, "per_speaker": {}} for s in systems}
+    per = {name: cross_validate(segs, config, systems) for name, segs in usable.items()}
+    metrics = ("nmse", "r", "paper_mse")
     out = {}
     for s in systems:
-        out[s] = {m: round(float(np.mean([p[s][m] for p in per])), 4) for m in ("nmse", "r", "paper_mse")}
+        out[s] = {m: round(float(np.mean([p[s][m] for p in per.values()])), 4) for m in metrics}
         out[s]["speakers"] = len(per)
+        out[s]["per_speaker"] = {name: {m: p[s][m] for m in metrics} for name, p in per.items()}
     return out
 
 
