@@ -13,10 +13,12 @@ from fastapi import FastAPI
 from mouthpiece import __version__
 from mouthpiece.api.engine import BatchEngine
 from mouthpiece.api.errors import install_error_handlers
+from mouthpiece.api.looplag import LoopLagMonitor
 from mouthpiece.api.registry import Registry
 from mouthpiece.api.routes import health, models
 from mouthpiece.api.routes.client import mount_client
 from mouthpiece.api.settings import Settings
+from mouthpiece.api.warmup import warm_up
 from mouthpiece.api.ws import SessionCounter
 from mouthpiece.api.ws import router as ws_router
 from mouthpiece.rooms.router import build_rooms_router
@@ -88,6 +90,10 @@ def create_app(settings: Settings) -> FastAPI:
             engine = BatchEngine(settings.tick_ms, max_pending_samples=max(16384, settings.max_audio_chunk_samples))
             await engine.start()
         app.state.engine = engine
+        if settings.warm_up:
+            await warm_up(registry, batch=engine is not None)
+        app.state.loop_lag = LoopLagMonitor(window=max(1, round(settings.loop_lag_window_s / 0.01)))
+        app.state.loop_lag.start()
         if not settings.token_required:
             log.warning("dev mode without MOUTHPIECE_API_TOKEN: model upload and delete are open to anyone")
         log.info("server ready", extra={"fields": {"models": len(registry), "data_dir": str(settings.data_dir),
@@ -97,6 +103,7 @@ def create_app(settings: Settings) -> FastAPI:
             yield
         finally:
             log.info("server stopping", extra={"fields": {"sessions": app.state.sessions.active}})
+            await app.state.loop_lag.stop()
             if engine is not None:
                 await engine.stop()
 

@@ -60,6 +60,11 @@ class Settings(BaseSettings):
                              "(models it refuses fall back per connection), 'session' = one StreamSession each")
     tick_ms: float = Field(5.0, gt=0, le=1000, description="batch engine: milliseconds between two ticks "
                                                              "(adds up to this much latency)")
+    warm_up: bool = Field(True, description="before reporting ready: exercise the default model (model, ONNX and "
+                          "numba kernels loaded, so the first client waits for none of it) and freeze the "
+                          "start-up heap out of the garbage collector (mouthpiece.api.warmup)")
+    loop_lag_window_s: float = Field(60.0, gt=0, le=3600, description="/healthz reports the event loop's "
+                                     "wake-up lateness (p50/p99/max) over this many seconds")
     redis_url: str | None = Field(None, description="Redis for cross-instance rooms (later); None = in-process")
     default_model_dir: Path | None = Field(_REPO / "models" / "default",
                                            description="bundle (file or directory) registered as the default")
