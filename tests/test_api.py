@@ -412,6 +412,37 @@ def test_unknown_route_and_method(http):
     expect_error(http.put("/api/models"), 405, "method_not_allowed", "PUT")
 
 
-def test_server_healthy_after_bad_requests(http):
+def test_server_healthy_after_bad_requests(server, http, bundle):
+    """A concurrent burst of the bad requests above leaves the server healthy, its models and disk untouched."""
+    limit = server.settings.max_upload_bytes
+    bad_requests = [  # (expected status, request) — each one of the refusals tested above
+        (401, lambda c: upload(c, b"x", token=None)),
+        (401, lambda c: upload(c, bundle, token="not-the-token-at-all")),
+        (401, lambda c: c.post("/api/models", content=b"x", headers={"Authorization": "Basic dXNlcjpwYXNz"})),
+        (400, lambda c: upload(c, b"")),
+        (422, lambda c: upload(c, os.urandom(5000))),
+        (422, lambda c: upload(c, _tampered(bundle))),
+        (413, lambda c: upload(c, b"\0" * (limit + 1))),
+        (403, lambda c: upload(c, _renamed(bundle, "default-test"))),
+        (422, lambda c: upload(c, bundle, replace="perhaps")),
+        (404, lambda c: c.get("/api/models/nope/bundle")),
+        (403, lambda c: c.delete("/api/models/default-test", headers=auth())),
+        (404, lambda c: c.delete("/api/models/nope", headers=auth())),
+        (405, lambda c: c.put("/api/models")),
+    ] * 3
+
+    def send(request) -> int:
+        with httpx.Client(base_url=server.http, timeout=60) as c:
+            return request(c).status_code
+
+    models_before = http.get("/api/models").json()
+    with concurrent.futures.ThreadPoolExecutor(8) as pool:
+        statuses = list(pool.map(send, [request for _, request in bad_requests]))
+    assert statuses == [status for status, _ in bad_requests]
     assert http.get("/healthz").json()["status"] == "ok"
-    assert [m["id"] for m in http.get("/api/models").json()["models"]] == ["default-test"]
+    assert http.get("/api/models").json() == models_before
+    assert incoming(server) == []
+    good = upload(http, _renamed(bundle, "after-the-burst"))
+    assert good.status_code == 201, good.text
+    assert http.delete("/api/models/after-the-burst", headers=auth()).status_code == 200
+    assert http.get("/api/models").json() == models_before and incoming(server) == []

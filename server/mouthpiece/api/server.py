@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,7 +39,26 @@ def serve(settings: Settings | None = None, **overrides) -> None:
     server = uvicorn.Server(uvicorn_config(settings, **overrides))
     host = settings.host if settings.host not in ("0.0.0.0", "::") else "127.0.0.1"
     print(f"Mouthpiece serving on http://{host}:{settings.port}/  (API docs: /docs)", file=sys.stderr, flush=True)
-    server.run()
+    run_until_signalled(server)
+
+
+def run_until_signalled(server) -> None:
+    """``server.run()`` in the main thread; returns normally once SIGINT or SIGTERM has shut the server down.
+
+    After a graceful shutdown uvicorn raises the signal that stopped it again, for a program embedding it. For the
+    ``serve`` command that turned Ctrl-C into a KeyboardInterrupt traceback (not a JSON log line) and SIGTERM into
+    death by signal (exit status 143) after a clean stop. While the server runs, both signals only ask it to stop.
+    """
+
+    def ask_to_stop(signum, frame) -> None:
+        server.should_exit = True
+
+    previous = {sig: signal.signal(sig, ask_to_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        server.run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
