@@ -73,6 +73,9 @@ sigma {smoothing['sigma_frames']} frames.
 the real talking-face samples in `../shared/data/av` (GRID, styletalk, VoxCeleb2, LRS2), lips tracked with
 MediaPipe face mesh, frontalised, speaker-level neutral (most-closed frame), A/V sync corrected
 (`docs/capture.md`). English only. Largest speakers: {speakers}.
+The articulography in `../shared/data/ema` (Haskins, MOCHA: three sentences) is not in it: its lip coils give
+2-3 of the 4 FAPs (MOCHA has no mouth-corner coil) in millimetres scaled by an assumed MNS0 (there is no face
+to measure it on), so they live in another visual space; `mouthpiece corpus build ../shared/data/ema/...` makes a corpus of them.
 
 **How well it does on a new voice** (speaker-independent: the 6 speakers with the most data held out in 2 folds,
 trained on all others; `python models/make_card.py`). Paper MSE (section 6, FAPs as fractions of MNS0, %), NMSE
