@@ -73,7 +73,8 @@ def cached_bundle(model_id: str = "test-model", *, name: str | None = None, seed
     if key not in _CACHE:
         if not _CACHE_DIR:
             _CACHE_DIR.append(Path(tempfile.mkdtemp(prefix="mouthpiece-test-bundles-")))
-        _CACHE[key] = build_bundle(_CACHE_DIR[0] / f"{model_id}-{seed}.mpb", model_id=model_id,
+        # one file per key: bundles of one id and seed but other names must not overwrite each other
+        _CACHE[key] = build_bundle(_CACHE_DIR[0] / f"{model_id}-{seed}-{len(_CACHE)}.mpb", model_id=model_id,
                                    name=name or f"Test model {model_id}", seed=seed)
     return _CACHE[key]
 
