@@ -17,7 +17,7 @@ Measured on a live socket (``--live``, and ``tests/test_bandwidth.py`` with the 
 (``mouthpiece.api.server``, the session engine: a pushed chunk yields its frames at once, so unpaced streaming
 gives the messages of real time) with the default model, a client streaming real speech through a TCP proxy
 that counts every byte of the WebSocket stream after Ready (FapFrames, End, close frame), with and without
-permessage-deflate (which browsers negotiate), at ``fap_batch_ms`` 0 (one message per frame) and 200.
+permessage-deflate (which browsers negotiate), with ``Hello.fap_batch_ms`` 0 (one message per frame) and 200.
 
 The "varint" column shows what the same deltas cost as `repeated sint32` (zigzag varints) instead of the
 Rice-coded `residuals` bit stream — the reason the schema uses the latter.
@@ -165,7 +165,7 @@ class ByteCounter:
 
 
 async def measure_live(port: int, pcm16: np.ndarray, *, fap_rate: float = 25.0, chunk_s: float = 0.04,
-                       compression: str | None = None) -> dict[str, float]:
+                       compression: str | None = None, fap_batch_ms: float | None = None) -> dict[str, float]:
     """Stream ``pcm16`` (int16 at 16 kHz) to the server on ``port``; bytes on the wire after Ready, per second
     of audio, in each direction (WebSocket frames incl. headers; not TCP/IP)."""
     from websockets.asyncio.client import connect
@@ -174,7 +174,7 @@ async def measure_live(port: int, pcm16: np.ndarray, *, fap_rate: float = 25.0, 
     async with counter as proxy_port:
         async with connect(f"ws://127.0.0.1:{proxy_port}/ws/synthesize", compression=compression,
                            max_size=None) as ws:
-            await ws.send(codec.encode_message(codec.hello(fap_rate=fap_rate)))
+            await ws.send(codec.encode_message(codec.hello(fap_rate=fap_rate, fap_batch_ms=fap_batch_ms)))
             assert codec.decode_server_message(await ws.recv()).WhichOneof("message") == "ready"
             down0, up0 = counter.down, counter.up
             n = int(round(chunk_s * SR))
@@ -201,24 +201,23 @@ def live_rates(seconds: float) -> None:
     pcm = np.clip(np.rint(y * 32768.0), -32768, 32767).astype(np.int16)
     print(f"\nLive socket: {source} ({len(pcm) / SR:.0f} s), default model, 25 fps requested, 40 ms chunks")
     print(f"{'fap_batch_ms':>12} {'deflate':>8} {'FAP msg/s':>9} {'down bit/s':>11} {'up kbit/s':>10}  vs 1 kbit/s")
-    for batch_ms in (0, 200):
-        port, tmp = free_port(), Path(tempfile.mkdtemp())
-        log = tmp / "server.log"
-        env = {**__import__("os").environ, "MOUTHPIECE_ENGINE": "session", "MOUTHPIECE_FAP_BATCH_MS": str(batch_ms),
-               "MOUTHPIECE_DEV_MODE": "true", "MOUTHPIECE_DATA_DIR": str(tmp / "data"),
-               "MOUTHPIECE_DEFAULT_MODEL_DIR": str(REPO / "models" / "default")}
-        proc = subprocess.Popen([sys.executable, "-m", "mouthpiece.api.server", "--port", str(port)], env=env,
-                                stdout=open(log, "wb"), stderr=subprocess.STDOUT)
-        try:
-            wait_for_server(proc, f"http://127.0.0.1:{port}/healthz", log)
+    port, tmp = free_port(), Path(tempfile.mkdtemp())
+    log = tmp / "server.log"
+    env = {**__import__("os").environ, "MOUTHPIECE_ENGINE": "session", "MOUTHPIECE_DEV_MODE": "true",
+           "MOUTHPIECE_DATA_DIR": str(tmp / "data"), "MOUTHPIECE_DEFAULT_MODEL_DIR": str(REPO / "models" / "default")}
+    proc = subprocess.Popen([sys.executable, "-m", "mouthpiece.api.server", "--port", str(port)], env=env,
+                            stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+    try:
+        wait_for_server(proc, f"http://127.0.0.1:{port}/healthz", log)
+        for batch_ms in (0.0, 200.0):  # chosen per connection in Hello.fap_batch_ms
             for compression in (None, "deflate"):
-                r = asyncio.run(measure_live(port, pcm, compression=compression))
+                r = asyncio.run(measure_live(port, pcm, compression=compression, fap_batch_ms=batch_ms))
                 verdict = "ok" if r["down_bps"] <= TARGET_BPS else "over"
-                print(f"{batch_ms:>12} {('yes' if r['deflate'] else 'no'):>8} {r['fap_msgs_per_s']:>9.1f} "
+                print(f"{batch_ms:>12g} {('yes' if r['deflate'] else 'no'):>8} {r['fap_msgs_per_s']:>9.1f} "
                       f"{r['down_bps']:>11.0f} {r['up_bps'] / 1000:>10.1f}  {verdict}")
-        finally:
-            proc.terminate()
-            proc.wait(timeout=30)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
 
 
 def audio_rate(chunk_s: float, seconds: float = 10.0) -> dict[str, float]:

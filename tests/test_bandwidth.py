@@ -2,7 +2,7 @@
 Ready, counted by a TCP proxy, for real speech through the default model at 25 fps.
 
 The protocol's target is <= 1 kbit/s for 4 FAPs at 25 fps including framing; it needs 200 ms batches
-(`fap_batch_ms`, proto/README.md). One message per frame (the default, for latency) costs about 3 kbit/s, of
+(`Hello.fap_batch_ms`, proto/README.md). One message per frame (the default, for latency) costs about 3 kbit/s, of
 which most is framing; permessage-deflate, which browsers negotiate, takes a further third to a half off.
 """
 
@@ -30,23 +30,28 @@ def pcm() -> np.ndarray:
     return np.clip(np.rint(y * 32768.0), -32768, 32767).astype(np.int16)
 
 
-def live(tmp_path, pcm, batch_ms: float, compression: str | None) -> dict:
-    settings = make_settings(tmp_path, default_model_dir=REPO / "models" / "default", engine="session",
-                             fap_batch_ms=batch_ms)
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    settings = make_settings(tmp_path_factory.mktemp("data"), default_model_dir=REPO / "models" / "default",
+                             engine="session")
     with LiveServer(settings) as srv:
-        return asyncio.run(measure_live(srv.port, pcm, compression=compression))
+        yield srv
+
+
+def live(server, pcm, batch_ms: float, compression: str | None) -> dict:
+    return asyncio.run(measure_live(server.port, pcm, compression=compression, fap_batch_ms=batch_ms))
 
 
 @pytest.mark.parametrize("compression", [None, "deflate"])
-def test_200_ms_batches_stay_under_1_kbit_per_second(tmp_path, pcm, compression):
-    r = live(tmp_path, pcm, 200, compression)
+def test_200_ms_batches_stay_under_1_kbit_per_second(server, pcm, compression):
+    r = live(server, pcm, 200, compression)
     assert r["ended"] and r["deflate"] == (compression == "deflate")
     assert r["fap_msgs_per_s"] == pytest.approx(5.0, abs=0.2)  # 25 fps in 5-frame messages
     assert r["down_bps"] <= TARGET_BPS, r
 
 
-def test_one_message_per_frame_costs_framing_and_deflate_recovers_some(tmp_path, pcm):
-    plain, deflated = live(tmp_path / "a", pcm, 0, None), live(tmp_path / "b", pcm, 0, "deflate")
+def test_one_message_per_frame_costs_framing_and_deflate_recovers_some(server, pcm):
+    plain, deflated = live(server, pcm, 0, None), live(server, pcm, 0, "deflate")
     assert plain["fap_msgs_per_s"] == pytest.approx(25.0, abs=0.5)
     # >= 2 bytes of WebSocket header + 2 of envelope + ~4 of FapFrames fields per message, whatever the values
     assert 25 * 8 * 8 < plain["down_bps"] < 4 * TARGET_BPS, plain

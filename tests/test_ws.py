@@ -167,6 +167,37 @@ def test_fap_batching_sends_fewer_larger_messages_with_the_same_frames(tmp_path,
     np.testing.assert_array_equal(q, expected)
 
 
+def message_sizes(res: Result) -> list[int]:
+    return [m.n_frames for m in res.of("faps")]
+
+
+def test_hello_chooses_the_batching_per_connection(server, pcm, default_bundle):
+    """Hello.fap_batch_ms overrides the server's default (here 0) for that connection only; Ready says what is in
+    effect; the frames are the same whatever the batching."""
+    expected, _ = reference_frames(default_bundle, pcm, 320, output_rate=25.0)
+    for asked, frames in ((200.0, 5), (120.0, 3), (30.0, 1), (0.0, 1), (None, 1)):
+        res = run(converse(server.ws, [codec.hello(fap_rate=25.0, fap_batch_ms=asked), *chunks(pcm, 320),
+                                       codec.end()]))
+        assert res.close_code == CloseCode.NORMAL, (asked, res.close_code)
+        ready, q, _ = decode_stream(res)
+        assert ready.fap_batch_ms == pytest.approx(0.0 if frames == 1 else 40.0 * frames), asked
+        sizes = message_sizes(res)
+        assert all(n >= frames and n % frames == 0 for n in sizes[:-1]), (asked, sizes)
+        np.testing.assert_array_equal(q, expected)
+
+
+def test_hello_can_turn_the_servers_batching_off(tmp_path, default_bundle, pcm):
+    # the session engine: each 40 ms chunk yields its one frame at once, so unbatched means one frame per message
+    settings = make_settings(tmp_path, default_model_dir=default_bundle, fap_batch_ms=200.0, engine="session")
+    with LiveServer(settings) as srv:
+        default = run(converse(srv.ws, [codec.hello(fap_rate=25.0), *chunks(pcm, 640), codec.end()]))
+        off = run(converse(srv.ws, [codec.hello(fap_rate=25.0, fap_batch_ms=0.0), *chunks(pcm, 640), codec.end()]))
+    assert decode_stream(default)[0].fap_batch_ms == pytest.approx(200.0)
+    assert decode_stream(off)[0].fap_batch_ms == 0.0
+    assert min(message_sizes(default)[:-1]) >= 5 and max(message_sizes(off)[:-1]) <= 2  # the last: End's flush
+    np.testing.assert_array_equal(decode_stream(default)[1], decode_stream(off)[1])
+
+
 def test_fap_rate_25_and_big_chunks(server, pcm, default_bundle):
     res = run(converse(server.ws, [codec.hello(fap_rate=25.0), *chunks(pcm, 4000), codec.end()]))
     assert res.close_code == CloseCode.NORMAL
@@ -228,6 +259,8 @@ BAD_CASES = {
                       ["OPUS is not supported"]),
     "fap rate too high": ([codec.hello(fap_rate=150.0)], codec.ErrorCode.UNSUPPORTED_FAP_RATE,
                           ["150.0", "100 fps"]),
+    "fap batch too long": ([codec.hello(fap_batch_ms=5000.0)], codec.ErrorCode.BAD_MESSAGE,
+                           ["Hello.fap_batch_ms 5000.0", "1000 ms"]),
     "out of order": ([codec.hello(), codec.audio_chunk(0, np.zeros(160, np.int16)),
                       codec.audio_chunk(5, np.zeros(160, np.int16))], codec.ErrorCode.OUT_OF_ORDER,
                      ["sequence 5 received, expected 1"]),

@@ -54,6 +54,8 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
     # ── client → server ──
     add("client_hello", codec.hello(sample_rate=16000, fap_rate=25.0))
     add("client_hello_model_defaults", codec.hello(model_id="speaker-anna_v2", sample_rate=0, fap_rate=0.0))
+    add("client_hello_batched", codec.hello(sample_rate=16000, fap_rate=25.0, fap_batch_ms=200.0))
+    add("client_hello_unbatched", codec.hello(sample_rate=16000, fap_rate=25.0, fap_batch_ms=0.0))
     t = np.arange(160)
     tone = np.rint(8000 * np.sin(2 * np.pi * 440 * t / 16000)).astype(np.int16)
     add("client_audio_first", codec.audio_chunk(0, tone), pcm16=tone.tolist())
@@ -78,6 +80,10 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
                      algorithmic_latency_samples=1600, faps=fmt25.to_pb(),
                      max_audio_chunk_samples=codec.MAX_AUDIO_CHUNK_SAMPLES)
     add("server_ready", pb.ServerMessage(ready=ready))
+    batched = pb.Ready()
+    batched.CopyFrom(ready)
+    batched.fap_batch_ms = 200.0
+    add("server_ready_batched", pb.ServerMessage(ready=batched))
 
     def add_faps(name: str, fmt: codec.FapFormat, q: np.ndarray, first: int, previous: np.ndarray | None,
                  wrap=None) -> pb.FapFrames:
@@ -186,6 +192,8 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
         E.UNSUPPORTED_SAMPLE_RATE, "1000 Hz")
     bad("invalid_hello_fap_rate", "ClientMessage", codec.encode_message(codec.hello(fap_rate=1000.0)),
         E.UNSUPPORTED_FAP_RATE, "1000 fps")
+    bad("invalid_hello_fap_batch", "ClientMessage", codec.encode_message(codec.hello(fap_batch_ms=-40.0)),
+        codec.ErrorCode.BAD_MESSAGE, "fap_batch_ms outside 0..1000")
     bad("invalid_audio_odd_bytes", "ClientMessage",
         codec.encode_message(pb.ClientMessage(audio=pb.AudioChunk(sequence=3, samples=b"\x01\x02\x03"))),
         E.BAD_MESSAGE, "3 bytes of PCM16")

@@ -16,7 +16,7 @@ export const MAX_MESSAGE_BYTES = 65536;
 export const MAX_AUDIO_CHUNK_SAMPLES = 16384;
 export const MAX_FAP_FRAMES_PER_MESSAGE = 1024;
 export const MAX_QUANTISED = 2 ** 30 - 1;
-const MIN_SAMPLE_RATE = 8000, MAX_SAMPLE_RATE = 48000, MAX_FAP_RATE = 200;
+const MIN_SAMPLE_RATE = 8000, MAX_SAMPLE_RATE = 48000, MAX_FAP_RATE = 200, MAX_FAP_BATCH_MS = 1000;
 const RICE_K_BITS = 5, MAX_RICE_K = 31;
 
 /** A malformed or disallowed message; `code` is the proto ErrorCode, the close code is 4000 + code. */
@@ -89,6 +89,9 @@ export function validateHello(h: Hello): void {
   if (h.encoding !== SampleEncoding.PCM16LE) throw new WireError(ErrorCode.UNSUPPORTED_ENCODING, `Hello.encoding ${SampleEncoding[h.encoding] ?? h.encoding} is not supported; send SAMPLE_ENCODING_PCM16LE`);
   if (h.sampleRate && (h.sampleRate < MIN_SAMPLE_RATE || h.sampleRate > MAX_SAMPLE_RATE)) throw new WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE, `Hello.sample_rate ${h.sampleRate} Hz is outside ${MIN_SAMPLE_RATE}..${MAX_SAMPLE_RATE} Hz (or 0)`);
   if (!Number.isFinite(h.fapRate) || h.fapRate < 0 || h.fapRate > MAX_FAP_RATE) throw new WireError(ErrorCode.UNSUPPORTED_FAP_RATE, `Hello.fap_rate ${h.fapRate} is outside 0..${MAX_FAP_RATE} fps`);
+  if (h.fapBatchMs !== undefined && !(Number.isFinite(h.fapBatchMs) && h.fapBatchMs >= 0 && h.fapBatchMs <= MAX_FAP_BATCH_MS)) {
+    throw new WireError(ErrorCode.BAD_MESSAGE, `Hello.fap_batch_ms ${h.fapBatchMs} is outside 0 (every frame at once)..${MAX_FAP_BATCH_MS} ms`);
+  }
 }
 
 function validateAudioSamples(sequence: number, nBytes: number): void {
@@ -115,10 +118,11 @@ export function checkFapStream(s: FapStream | undefined): asserts s is FapStream
 
 // ───────────── builders ─────────────
 
-export function helloMessage(opts: { modelId?: string; sampleRate: number; fapRate?: number }): ClientMessage {
-  return create(ClientMessageSchema, {
-    message: { case: 'hello', value: create(HelloSchema, { protocolVersion: PROTOCOL_VERSION, modelId: opts.modelId ?? '', sampleRate: opts.sampleRate, encoding: SampleEncoding.PCM16LE, fapRate: opts.fapRate ?? 0 }) },
-  });
+/** `fapBatchMs`: FAP frames the server holds per message, in ms (undefined = the server's default, 0 = none). */
+export function helloMessage(opts: { modelId?: string; sampleRate: number; fapRate?: number; fapBatchMs?: number }): ClientMessage {
+  const hello = create(HelloSchema, { protocolVersion: PROTOCOL_VERSION, modelId: opts.modelId ?? '', sampleRate: opts.sampleRate, encoding: SampleEncoding.PCM16LE, fapRate: opts.fapRate ?? 0 });
+  if (opts.fapBatchMs !== undefined) hello.fapBatchMs = opts.fapBatchMs;
+  return create(ClientMessageSchema, { message: { case: 'hello', value: hello } });
 }
 
 export function audioMessage(sequence: number, samples: Uint8Array): ClientMessage {

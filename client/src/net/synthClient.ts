@@ -16,6 +16,8 @@ export interface SynthClientOptions {
   inputRate: number;
   modelId?: string;
   fapRate?: number;
+  /** FAP frames the server holds per message, in ms (fewer bytes, more latency; undefined = server default). */
+  fapBatchMs?: number;
   /** Extra playout delay beyond the server's algorithmic latency (network jitter), seconds. */
   jitterMargin?: number;
   /** Follow the observed frame arrival (DelayEstimator) instead of a fixed latency + margin. */
@@ -87,7 +89,7 @@ export class SynthClient {
     this.ready = false;
     this.uplink.reset();
     this.streamStart = this.uplink.sentSamples;
-    const data = encodeClientMessage(helloMessage({ modelId: this.opts.modelId, sampleRate: 0, fapRate: this.opts.fapRate ?? 25 }));
+    const data = encodeClientMessage(helloMessage({ modelId: this.opts.modelId, sampleRate: 0, fapRate: this.opts.fapRate ?? 25, fapBatchMs: this.opts.fapBatchMs }));
     this.socket.send(data);
     this.helloBytes += data.length;
   }
@@ -99,7 +101,7 @@ export class SynthClient {
     try {
       const msg = decodeServerMessage(data);
       const m = msg.message;
-      if (m.case === 'ready') this.onReady(m.value.modelId, m.value.modelName, m.value.sampleRate, m.value.algorithmicLatencySamples, m.value.maxAudioChunkSamples, m.value.faps!);
+      if (m.case === 'ready') this.onReady(m.value.modelId, m.value.modelName, m.value.sampleRate, m.value.algorithmicLatencySamples + Math.round(m.value.fapBatchMs / 1000 * m.value.sampleRate), m.value.maxAudioChunkSamples, m.value.faps!);
       else if (m.case === 'faps') this.onFaps(m.value);
       else if (m.case === 'error') this.opts.onError?.(m.value.message, m.value.code);
       else if (m.case === 'end') this.opts.onState?.('ended');

@@ -41,6 +41,7 @@ let stopSource: (() => void) | null = null;
 function newClient(inputRate: number, live: boolean): SynthClient {
   const c = new SynthClient({
     url: `${wsOrigin(params)}/ws/synthesize`, inputRate, modelId: params.get('model') ?? '',
+    fapBatchMs: params.has('batch') ? Number(params.get('batch')) : undefined, // ?batch=200: < 1 kbit/s of FAPs
     adaptiveDelay: live, // the microphone: as little delay as the frames allow; a file is played at a fixed delay
     onState: (s) => { ui.conn.textContent = s; },
     onReady: (info) => {

@@ -382,16 +382,18 @@ class Connection:
             raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be loaded: {exc}") from None
         opened = open_stream(model, hello, model_id=model_id, model_name=model.name,
                              max_audio_chunk_samples=self.settings.max_audio_chunk_samples,
-                             make_stream=self._make_stream if self.engine is not None else None)
+                             make_stream=self._make_stream if self.engine is not None else None,
+                             fap_batch_ms=self.settings.fap_batch_ms)
         session, fmt, ready = opened.session, opened.fmt, opened.ready
         self.session, self.model_id = session, model_id
         self.encoder = codec.FapEncoder(fmt)
-        self.batcher = FrameBatcher(round(self.settings.fap_batch_ms / 1000.0 * fmt.fap_rate), len(model.fap_ids))
+        self.batcher = FrameBatcher(opened.frames_per_message, len(model.fap_ids))
         data = codec.encode_message(pb.ServerMessage(ready=ready))
         await self.ws.send_bytes(data)
         self.bytes_out += len(data)
         log.info("session started", extra={"fields": {
             "model": model_id, "fap_rate": fmt.fap_rate, "latency_ms": round(session.latency_ms, 1),
+            "fap_batch_ms": round(ready.fap_batch_ms, 1),
             "engine": "batch" if self.batched else "session", "client": _client(self.ws)}})
 
     def _make_stream(self, model, output_rate: float):

@@ -88,6 +88,8 @@ MAX_QUANTISED = (1 << 30) - 1
 
 MIN_SAMPLE_RATE, MAX_SAMPLE_RATE = 8000, 48000
 MAX_FAP_RATE = 200.0
+MAX_FAP_BATCH_MS = 1000.0
+"""Largest Hello.fap_batch_ms: FAP frames held per message, in ms of frames."""
 _RICE_K_BITS = 5
 _MAX_RICE_K = (1 << _RICE_K_BITS) - 1
 
@@ -687,6 +689,10 @@ def validate_hello(msg: pb.Hello) -> pb.Hello:
     if not math.isfinite(rate) or rate < 0 or rate > MAX_FAP_RATE:
         raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE,
                         f"Hello.fap_rate {rate!r} is outside 0 (model default) .. {MAX_FAP_RATE:g} fps")
+    if msg.HasField("fap_batch_ms") and not (math.isfinite(msg.fap_batch_ms)
+                                              and 0 <= msg.fap_batch_ms <= MAX_FAP_BATCH_MS):
+        raise WireError(ErrorCode.BAD_MESSAGE, f"Hello.fap_batch_ms {msg.fap_batch_ms!r} is outside "
+                        f"0 (every frame at once) .. {MAX_FAP_BATCH_MS:g} ms")
     if len(msg.model_id) > 128 or any(not ch.isprintable() for ch in msg.model_id):
         raise WireError(ErrorCode.BAD_MESSAGE,
                         f"Hello.model_id {msg.model_id[:40]!r} is not a model id (printable, ≤ 128 chars)")
@@ -759,10 +765,14 @@ def decode_server_message(data: bytes | bytearray | memoryview | str) -> pb.Serv
 
 
 def hello(*, model_id: str = "", sample_rate: int = 16000, fap_rate: float = 0.0,
-          encoding: int = pb.SAMPLE_ENCODING_PCM16LE, protocol_version: int = PROTOCOL_VERSION
-          ) -> pb.ClientMessage:
-    return pb.ClientMessage(hello=pb.Hello(protocol_version=protocol_version, model_id=model_id,
-                                           sample_rate=sample_rate, encoding=encoding, fap_rate=fap_rate))
+          encoding: int = pb.SAMPLE_ENCODING_PCM16LE, protocol_version: int = PROTOCOL_VERSION,
+          fap_batch_ms: float | None = None) -> pb.ClientMessage:
+    """A Hello; ``fap_batch_ms`` None leaves the field unset (the server's default batching)."""
+    msg = pb.Hello(protocol_version=protocol_version, model_id=model_id, sample_rate=sample_rate,
+                   encoding=encoding, fap_rate=fap_rate)
+    if fap_batch_ms is not None:
+        msg.fap_batch_ms = fap_batch_ms
+    return pb.ClientMessage(hello=msg)
 
 
 def audio_chunk(sequence: int, samples: np.ndarray | bytes) -> pb.ClientMessage:

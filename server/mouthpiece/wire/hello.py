@@ -30,12 +30,19 @@ def choose_output_step(feature_rate: float, fap_rate: float) -> int:
     return max(1, int(math.floor(feature_rate / fap_rate + 0.5)))
 
 
+def batch_frames(fap_batch_ms: float, fap_rate: float) -> int:
+    """FAP frames per message for ``fap_batch_ms`` of frames at ``fap_rate`` fps (nearest whole number, >= 1)."""
+    return max(1, int(math.floor(fap_batch_ms / 1000.0 * fap_rate + 0.5)))
+
+
 @dataclass
 class OpenedStream:
     session: Any
     """The stream: a StreamSession, or what ``open_stream``'s ``make_stream`` returned (e.g. a batch stream)."""
     fmt: codec.FapFormat
     ready: pb.Ready
+    frames_per_message: int = 1
+    """FAP frames the caller holds for one FapFrames message (Ready.fap_batch_ms in frames)."""
 
     @property
     def sample_rate(self) -> int:
@@ -44,8 +51,12 @@ class OpenedStream:
 
 def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_name: str,
                 max_audio_chunk_samples: int,
-                make_stream: Callable[[SynthesisModel, float], Any] | None = None) -> OpenedStream:
+                make_stream: Callable[[SynthesisModel, float], Any] | None = None,
+                fap_batch_ms: float = 0.0) -> OpenedStream:
     """Validate ``hello`` against ``model`` and build the session, FAP format and Ready message.
+
+    ``fap_batch_ms``: the batching the caller applies when ``hello`` does not set ``Hello.fap_batch_ms``
+    (0 = none); a caller that never batches (rooms) ignores ``frames_per_message``.
 
     ``make_stream(model, output_rate)`` builds the stream instead of ``StreamSession(model, input_rate=sr,
     output_rate=output_rate)``; whatever it returns must have ``latency_samples`` (Ready reports it).
@@ -73,8 +84,11 @@ def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_
         raise WireError(ErrorCode.UNSUPPORTED_FAP_RATE, f"Hello.fap_rate {hello.fap_rate!r}: {exc}") from None
     except ValueError as exc:
         raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {model_id!r} cannot be streamed: {exc}") from None
+    fap_rate = feature_rate / step
+    frames = batch_frames(hello.fap_batch_ms if hello.HasField("fap_batch_ms") else fap_batch_ms, fap_rate)
     ready = pb.Ready(protocol_version=codec.PROTOCOL_VERSION, model_id=model_id, model_name=model_name,
                      sample_rate=sr, encoding=pb.SAMPLE_ENCODING_PCM16LE, feature_rate=feature_rate,
                      algorithmic_latency_samples=int(session.latency_samples), faps=fmt.to_pb(),
-                     max_audio_chunk_samples=max_audio_chunk_samples)
-    return OpenedStream(session, fmt, ready)
+                     max_audio_chunk_samples=max_audio_chunk_samples,
+                     fap_batch_ms=0.0 if frames == 1 else frames * 1000.0 / fap_rate)
+    return OpenedStream(session, fmt, ready, frames)

@@ -116,18 +116,20 @@ class ServerMessage(_message.Message):
     def __init__(self, ready: _Optional[_Union[Ready, _Mapping]] = ..., faps: _Optional[_Union[FapFrames, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., end: _Optional[_Union[End, _Mapping]] = ..., room_state: _Optional[_Union[RoomState, _Mapping]] = ..., presence: _Optional[_Union[Presence, _Mapping]] = ..., participant_audio: _Optional[_Union[ParticipantAudio, _Mapping]] = ..., participant_faps: _Optional[_Union[ParticipantFaps, _Mapping]] = ...) -> None: ...
 
 class Hello(_message.Message):
-    __slots__ = ("protocol_version", "model_id", "sample_rate", "encoding", "fap_rate")
+    __slots__ = ("protocol_version", "model_id", "sample_rate", "encoding", "fap_rate", "fap_batch_ms")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     SAMPLE_RATE_FIELD_NUMBER: _ClassVar[int]
     ENCODING_FIELD_NUMBER: _ClassVar[int]
     FAP_RATE_FIELD_NUMBER: _ClassVar[int]
+    FAP_BATCH_MS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: int
     model_id: str
     sample_rate: int
     encoding: SampleEncoding
     fap_rate: float
-    def __init__(self, protocol_version: _Optional[int] = ..., model_id: _Optional[str] = ..., sample_rate: _Optional[int] = ..., encoding: _Optional[_Union[SampleEncoding, str]] = ..., fap_rate: _Optional[float] = ...) -> None: ...
+    fap_batch_ms: float
+    def __init__(self, protocol_version: _Optional[int] = ..., model_id: _Optional[str] = ..., sample_rate: _Optional[int] = ..., encoding: _Optional[_Union[SampleEncoding, str]] = ..., fap_rate: _Optional[float] = ..., fap_batch_ms: _Optional[float] = ...) -> None: ...
 
 class AudioChunk(_message.Message):
     __slots__ = ("sequence", "samples")
@@ -178,7 +180,7 @@ class FapStream(_message.Message):
     def __init__(self, fap_ids: _Optional[_Iterable[int]] = ..., units: _Optional[_Iterable[_Union[FapUnit, str]]] = ..., quant_steps: _Optional[_Iterable[int]] = ..., sample_rate: _Optional[int] = ..., frame_period_samples: _Optional[int] = ..., keyframe_interval: _Optional[int] = ...) -> None: ...
 
 class Ready(_message.Message):
-    __slots__ = ("protocol_version", "model_id", "model_name", "sample_rate", "encoding", "feature_rate", "algorithmic_latency_samples", "faps", "max_audio_chunk_samples")
+    __slots__ = ("protocol_version", "model_id", "model_name", "sample_rate", "encoding", "feature_rate", "algorithmic_latency_samples", "faps", "max_audio_chunk_samples", "fap_batch_ms")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_NAME_FIELD_NUMBER: _ClassVar[int]
@@ -188,6 +190,7 @@ class Ready(_message.Message):
     ALGORITHMIC_LATENCY_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     FAPS_FIELD_NUMBER: _ClassVar[int]
     MAX_AUDIO_CHUNK_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    FAP_BATCH_MS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: int
     model_id: str
     model_name: str
@@ -197,7 +200,8 @@ class Ready(_message.Message):
     algorithmic_latency_samples: int
     faps: FapStream
     max_audio_chunk_samples: int
-    def __init__(self, protocol_version: _Optional[int] = ..., model_id: _Optional[str] = ..., model_name: _Optional[str] = ..., sample_rate: _Optional[int] = ..., encoding: _Optional[_Union[SampleEncoding, str]] = ..., feature_rate: _Optional[float] = ..., algorithmic_latency_samples: _Optional[int] = ..., faps: _Optional[_Union[FapStream, _Mapping]] = ..., max_audio_chunk_samples: _Optional[int] = ...) -> None: ...
+    fap_batch_ms: float
+    def __init__(self, protocol_version: _Optional[int] = ..., model_id: _Optional[str] = ..., model_name: _Optional[str] = ..., sample_rate: _Optional[int] = ..., encoding: _Optional[_Union[SampleEncoding, str]] = ..., feature_rate: _Optional[float] = ..., algorithmic_latency_samples: _Optional[int] = ..., faps: _Optional[_Union[FapStream, _Mapping]] = ..., max_audio_chunk_samples: _Optional[int] = ..., fap_batch_ms: _Optional[float] = ...) -> None: ...
 
 class FapFrames(_message.Message):
     __slots__ = ("first_frame", "n_frames", "keyframe", "residuals")
