@@ -225,16 +225,19 @@ class Connection:
             raise _Disconnected(None)
         await self._put(codec.encode_message(message))
 
+    def _parts(self, block, producer: str) -> list[np.ndarray]:
+        """A block's frames as message-sized parts, once checked to continue the stream where it stands."""
+        expected = self.encoder.next_frame + self.batcher.held
+        if block.first_index != expected:
+            raise RuntimeError(f"{producer} produced frame {block.first_index}, the encoder expected {expected}")
+        return self.batcher.add(block.values)
+
     async def emit(self, block) -> None:
-        n = len(block)
-        if n == 0:
+        if len(block) == 0:
             return
-        if block.first_index != self.encoder.next_frame + self.batcher.held:
-            raise RuntimeError(f"session produced frame {block.first_index}, the encoder expected "
-                               f"{self.encoder.next_frame + self.batcher.held}")
-        for part in self.batcher.add(block.values):
+        for part in self._parts(block, "session"):
             await self.enqueue(pb.ServerMessage(faps=self.encoder.encode(part)))
-        self.frames_out += n
+        self.frames_out += len(block)
 
     # ── batch engine: frames arrive from the tick task ──
 
@@ -245,14 +248,10 @@ class Connection:
         try:
             if block is None:
                 raise RuntimeError("the batch tick failed (see the server log)")
-            n = len(block)
-            if n == 0:
+            if len(block) == 0:
                 return
-            if block.first_index != self.encoder.next_frame + self.batcher.held:
-                raise RuntimeError(f"batch produced frame {block.first_index}, the encoder expected "
-                                   f"{self.encoder.next_frame + self.batcher.held}")
-            self._deliver_parts(self.batcher.add(block.values))
-            self.frames_out += n
+            self._deliver_parts(self._parts(block, "batch"))
+            self.frames_out += len(block)
         except Exception as exc:  # noqa: BLE001 - a bug: this connection ends with INTERNAL, the others go on
             log.exception("delivering a batch block failed")
             self._abort(WireError(ErrorCode.INTERNAL, f"internal error: {type(exc).__name__}: {exc}"[:500]))
