@@ -123,6 +123,39 @@ def test_room_relays_voice_and_face_presence_mute_and_a_slow_receiver_never_stal
     run(main(), timeout=90)
 
 
+@pytest.mark.parametrize("engine", ["batch", "session"])
+def test_a_listener_gets_exactly_the_speakers_stream(tmp_path, bundle, pcm, engine):
+    """A speaker's FAP frames reach a listener equal to an in-process StreamSession on the same audio (after the
+    wire's quantisation), whether the server synthesises the room's speakers in its shared batch or one by one."""
+    from mouthpiece.bundle import load_bundle
+    from mouthpiece.synth.stream import StreamSession
+
+    settings = make_settings(tmp_path, default_model_dir=bundle, dev_mode=True, api_token="", engine=engine)
+
+    async def main(srv):
+        speaker = await Participant(srv.ws, "exact", "Speaker", role=pb.ROLE_TEACHER).connect()
+        listener = await Participant(srv.ws, "exact", "Listener").connect()
+        await eventually(lambda: len(speaker.presence(JOINED)) == 1, what="speaker told of the listener")
+        await speaker.stream(pcm, chunk=640, speed=4.0)
+        await speaker.send(codec.end())  # the last frames are flushed, then the speaker leaves
+        await speaker.wait_closed()
+        await eventually(lambda: any(p.participant.id == speaker.id for p in listener.presence(LEFT)), what="LEFT")
+        values = listener.fap_values(speaker.id)
+        await listener.close()
+        return speaker.ready, values
+
+    with LiveServer(settings) as srv:
+        ready, values = run(main(srv))
+    fmt = codec.FapFormat.from_pb(ready.faps)
+    session = StreamSession(load_bundle(bundle), input_rate=16000, output_rate=ready.feature_rate,
+                            backend="numpy" if engine == "batch" else "onnx")
+    blocks = [session.push(pcm[o:o + 640]) for o in range(0, len(pcm), 640)] + [session.flush()]
+    expected = np.vstack([b.values for b in blocks if len(b)])
+    expected = codec.dequantise_faps(codec.quantise_faps(expected, fmt.quant_steps), fmt.quant_steps)
+    assert values.shape == expected.shape
+    np.testing.assert_array_equal(values, expected)
+
+
 def test_relayed_audio_carries_its_place_in_the_fap_time_base_and_participants_their_latency(server):
     """ParticipantAudio.first_sample counts the speaker's synthesised samples: contiguous for an unmuted speaker
     whatever the chunk sizes, contiguous across a mute (sequence jumps, muted audio is not in the time base),

@@ -11,7 +11,7 @@ from pathlib import Path
 from fastapi import FastAPI
 
 from mouthpiece import __version__
-from mouthpiece.api.engine import BatchEngine
+from mouthpiece.synth.engine import BatchEngine
 from mouthpiece.api.errors import install_error_handlers
 from mouthpiece.api.looplag import LoopLagMonitor
 from mouthpiece.api.registry import Registry

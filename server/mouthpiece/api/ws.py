@@ -3,7 +3,7 @@
 Two engines (``Settings.engine``), the same wire behaviour:
 
 ``batch`` (default): every connection is one stream of a shared :class:`mouthpiece.synth.batch.StreamBatch`
-per model (``mouthpiece.api.engine.BatchEngine``)::
+per model (``mouthpiece.synth.engine.BatchEngine``)::
 
     Hello ─▶ Ready    AudioChunk ─▶ batch.push    (every tick_ms: batch.tick ─▶ FapFrames of every stream)
     End ─▶ batch.flush ─▶ FapFrames, End, 1000    disconnect / error ─▶ batch.remove
@@ -45,9 +45,8 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, WebSocket
 
-from mouthpiece.api.engine import BatchStream
-from mouthpiece.errors import InputError, ModelError
-from mouthpiece.synth.stream import StreamSession
+from mouthpiece.errors import ModelError
+from mouthpiece.synth.engine import BatchStream, open_batched_or_session
 from mouthpiece.wire.hello import open_stream
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
@@ -397,13 +396,9 @@ class Connection:
 
     def _make_stream(self, model, output_rate: float):
         """open_stream's factory: a stream of the model's batch, or a StreamSession if the batch refuses it."""
-        try:
-            stream = self.engine.open(model, output_rate, self.deliver)
-        except InputError as exc:
-            log.info("batch engine refused the model; per-stream session", extra={"fields": {
-                "model": model.name, "reason": str(exc)}})
-            return StreamSession(model, input_rate=int(model.feature_config.sr), output_rate=output_rate)
-        self.session, self.batched = stream, True  # closed by close_stream() whatever happens next
+        stream = open_batched_or_session(self.engine, model, output_rate, self.deliver)
+        if isinstance(stream, BatchStream):
+            self.session, self.batched = stream, True  # closed by close_stream() whatever happens next
         return stream
 
     def close_stream(self) -> None:

@@ -8,8 +8,10 @@ Conversation (binary protobuf envelopes, proto/mouthpiece/v1/stream.proto)::
     C: Mute{muted}                                    FapFrames of my own face
     C: Leave (or End: flush my last frames first)  S: close 1000
 
-The server runs one :class:`~mouthpiece.synth.StreamSession` per participant with the model chosen in Hello
-(the default model if none) and relays, to every other participant of the room, the AudioChunk unchanged
+Each participant's audio is synthesised with the model chosen in Hello (the default model if none) as one stream
+of the app's shared :class:`~mouthpiece.synth.engine.BatchEngine` (``Settings.engine = "batch"``, the default: the
+frames come from its tick task), or in a :class:`~mouthpiece.synth.StreamSession` of its own (``"session"``, or
+a model the batch refuses); either way the frames are the same. The server relays, to every other participant of the room, the AudioChunk unchanged
 (``ParticipantAudio``) and the FAP frames coded once by that speaker's :class:`~mouthpiece.wire.codec.FapEncoder`
 (``ParticipantFaps``; a keyframe is forced whenever someone joins). Messages are serialised once and shared
 by every receiver's bounded queue (see :mod:`mouthpiece.rooms.hub`): a slow receiver loses its oldest media
@@ -18,9 +20,9 @@ messages (counted), a dead or stalled one is removed and the others get ``Presen
 While muted, the participant's audio is neither relayed nor synthesised, so the relayed audio and the FAP
 time base stay aligned (frame n depicts relayed sample n × frame_period_samples); relayed AudioChunk
 sequence numbers then jump. Every ``ParticipantAudio`` carries ``first_sample``: the number of the speaker's
-samples pushed into their StreamSession before this chunk, i.e. the chunk's exact place in the FAP time base
+samples pushed into their stream before this chunk, i.e. the chunk's exact place in the FAP time base
 (contiguous across a mute, since muted audio is not counted; a receiver that sees it jump lost chunks in its
-queue). ``Participant.algorithmic_latency_samples`` is the speaker's ``StreamSession.latency_samples``. After Join there is no idle timeout (a listener sends nothing); dead peers are
+queue). ``Participant.algorithmic_latency_samples`` is the speaker's stream's ``latency_samples``. After Join there is no idle timeout (a listener sends nothing); dead peers are
 found by WebSocket pings and by the send stall timeout.
 
 ``build_rooms_router(settings)`` returns the router with its lifespan (hub + backend + cluster); the app
@@ -47,6 +49,7 @@ from mouthpiece.errors import InputError, ModelError
 from mouthpiece.rooms.backend import backend_from_url
 from mouthpiece.rooms.cluster import Cluster
 from mouthpiece.rooms.hub import Hub, Member, ParticipantInfo, RoomFullError, VoiceActivity, pump
+from mouthpiece.synth.engine import BatchStream, open_batched_or_session
 from mouthpiece.wire.hello import open_stream
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
@@ -99,7 +102,7 @@ class _Disconnected(Exception):
 
 
 class ClassroomConnection:
-    """One participant's socket: protocol state, their StreamSession and FapEncoder, their hub member."""
+    """One participant's socket: protocol state, their synthesis stream and FapEncoder, their hub member."""
 
     def __init__(self, ws: WebSocket, room: str, cluster: Cluster, options: RoomOptions, settings,
                  provider: ModelProvider) -> None:
@@ -109,7 +112,9 @@ class ClassroomConnection:
         self.options = options
         self.settings = settings
         self.provider = provider
-        self.session = None
+        self.session = None  # a BatchStream of the app's BatchEngine (frames via _deliver) or a StreamSession
+        self.batched = False
+        self.fatal: BaseException | None = None  # set from the tick task when this stream's batch failed
         self.encoder: codec.FapEncoder | None = None
         self.fmt: codec.FapFormat | None = None
         self.sample_rate = 16000
@@ -164,7 +169,7 @@ class ClassroomConnection:
             msg = await self.receive(None)
             case = msg.WhichOneof("message")
             if case == "audio":
-                self.on_audio(msg.audio)
+                await self.on_audio(msg.audio)
                 await asyncio.sleep(0)  # let the senders run between chunks that arrived in a burst
             elif case == "mute":
                 self.on_mute(msg.mute.muted)
@@ -186,12 +191,33 @@ class ClassroomConnection:
             raise WireError(ErrorCode.UNKNOWN_MODEL, str(exc).strip("'\"")) from None
         except ModelError as exc:
             raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {hello.model_id!r} cannot be loaded: {exc}") from None
+        engine = getattr(self.ws.app.state, "engine", None)
         opened = open_stream(resolved.model, hello, model_id=resolved.model_id, model_name=resolved.name,
-                             max_audio_chunk_samples=self.settings.max_audio_chunk_samples)
+                             max_audio_chunk_samples=self.settings.max_audio_chunk_samples,
+                             make_stream=lambda model, rate: self._open(engine, model, rate))
         self.session, self.fmt, ready = opened.session, opened.fmt, opened.ready
         self.encoder = codec.FapEncoder(self.fmt)
         self.sample_rate, self.model_id = opened.sample_rate, resolved.model_id
         await self.ws.send_bytes(codec.encode_message(pb.ServerMessage(ready=ready)))
+
+    def _open(self, engine, model, output_rate: float):
+        """open_stream's factory: this speaker's stream in the model's shared batch (or a StreamSession)."""
+        stream = open_batched_or_session(engine, model, output_rate, self._deliver)
+        if isinstance(stream, BatchStream):
+            self.session, self.batched = stream, True  # left by cleanup() whatever happens next
+        return stream
+
+    def _deliver(self, block) -> None:
+        """Frames from the batch engine's tick task (None: the batch failed). Never raises into the tick."""
+        try:
+            if block is None:
+                raise RuntimeError("the batch tick failed (see the server log)")
+            self.emit(block)
+        except Exception as exc:  # noqa: BLE001 - this participant ends with INTERNAL; the room goes on
+            if self.fatal is None:
+                self.fatal = exc
+            if self.runner is not None and not self.runner.done():
+                self.runner.cancel()
 
     async def join(self, join: pb.Join) -> None:
         if join.room != self.room:
@@ -211,7 +237,7 @@ class ClassroomConnection:
             "room": self.room, "id": self.member.id, "name": info.display_name, "model": self.model_id,
             "role": "teacher" if join.role == pb.ROLE_TEACHER else "student", "node": self.cluster.node}})
 
-    def on_audio(self, chunk: pb.AudioChunk) -> None:
+    async def on_audio(self, chunk: pb.AudioChunk) -> None:
         self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
         member = self.member
         if member.info.muted or member.gone:
@@ -224,7 +250,10 @@ class ClassroomConnection:
         self.cluster.relay(member, codec.encode_message(pb.ServerMessage(
             participant_audio=pb.ParticipantAudio(participant=member.id, audio=chunk, first_sample=first_sample))))
         self.samples_pushed += len(samples)
-        self.emit(self.session.push(samples))
+        if self.batched:
+            await self.session.push(samples)  # its frames come through _deliver at the next tick
+        else:
+            self.emit(self.session.push(samples))
 
     def emit(self, block) -> None:
         n = len(block)
@@ -287,6 +316,8 @@ class ClassroomConnection:
         await self.close(error.close_code, reason=error.code.name.lower())
 
     async def cleanup(self) -> None:
+        if self.batched:
+            self.session.close()  # leave the batch (idempotent; End has already flushed it)
         if self.member is not None:
             self.cluster.leave(self.member, reason="dead" if self.dead else "disconnected")
         await self.stop_sender()
@@ -339,6 +370,8 @@ def build_rooms_router(settings=None, *, model_provider: ModelProvider | None = 
             try:
                 await conn.runner
             except asyncio.CancelledError:
+                if conn.fatal is not None:  # the batch failed for this stream: INTERNAL below
+                    raise conn.fatal from None
                 if not conn.dead:
                     raise
                 outcome = {"result": "removed", "why": "socket dead or stalled"}

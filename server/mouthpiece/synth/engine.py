@@ -27,9 +27,24 @@ from mouthpiece.errors import InputError
 from mouthpiece.synth.batch import StreamBatch
 from mouthpiece.synth.stream import FapBlock
 
-log = logging.getLogger("mouthpiece.api.engine")
+log = logging.getLogger("mouthpiece.synth.engine")
 
 Deliver = Callable[[FapBlock], None]
+
+
+def open_batched_or_session(engine: BatchEngine | None, model, output_rate: float, deliver: Deliver):
+    """A stream of ``model`` at ``output_rate``: a ``BatchStream`` of the engine's shared batch (its frames come
+    through ``deliver`` from the tick task; ``await push``), or, without an engine or for a model the batch
+    refuses, a ``StreamSession`` (its frames are what ``push`` returns)."""
+    from mouthpiece.synth.stream import StreamSession  # noqa: PLC0415
+
+    if engine is not None:
+        try:
+            return engine.open(model, output_rate, deliver)
+        except InputError as exc:
+            log.info("batch engine refused the model; per-stream session", extra={"fields": {
+                "model": model.name, "reason": str(exc)}})
+    return StreamSession(model, input_rate=int(model.feature_config.sr), output_rate=output_rate)
 
 
 class BatchStream:
