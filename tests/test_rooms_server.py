@@ -156,6 +156,44 @@ def test_a_listener_gets_exactly_the_speakers_stream(tmp_path, bundle, pcm, engi
     np.testing.assert_array_equal(values, expected)
 
 
+def test_a_failing_batch_ends_its_streams_with_internal_and_the_server_goes_on(tmp_path, bundle, pcm, monkeypatch):
+    """A bug in the shared batch's tick: every participant with a stream in that batch (here both: a listener's
+    microphone stream is in it too) gets Error INTERNAL and close 4015, since the batch's state is suspect; the
+    room and the server go on, and the next participants stream normally."""
+    import httpx
+
+    from mouthpiece.synth.batch import StreamBatch
+
+    settings = make_settings(tmp_path, default_model_dir=bundle, dev_mode=True, api_token="")
+
+    def broken_tick(self, *, pushed_only=False):
+        raise RuntimeError("a bug in the tick")
+
+    async def main(srv):
+        speaker = await Participant(srv.ws, "broken", "Speaker", role=pb.ROLE_TEACHER).connect()
+        listener = await Participant(srv.ws, "broken", "Listener").connect()
+        monkeypatch.setattr(StreamBatch, "tick", broken_tick)
+        await speaker.send_audio(pcm[:640])
+        await speaker.wait_closed()
+        await listener.wait_closed()
+        monkeypatch.undo()
+        after = await Participant(srv.ws, "broken", "After").connect()
+        again = await Participant(srv.ws, "broken", "Again", role=pb.ROLE_TEACHER).connect()
+        await again.stream(pcm[:6400], chunk=640, speed=4.0)
+        await eventually(lambda: len(after.fap_values(again.id)) > 0, what="the next speaker's face")
+        await again.close()
+        await after.close()
+        return speaker, listener
+
+    with LiveServer(settings) as srv:
+        failed = run(main(srv))
+        assert httpx.get(f"{srv.http}/healthz").json()["status"] == "ok"
+    for p in failed:
+        (error,) = [m.error for m in p.of("error")]
+        assert error.code == codec.ErrorCode.INTERNAL and "batch tick failed" in error.message, error
+        assert p.closed[0] == 4015
+
+
 def test_relayed_audio_carries_its_place_in_the_fap_time_base_and_participants_their_latency(server):
     """ParticipantAudio.first_sample counts the speaker's synthesised samples: contiguous for an unmuted speaker
     whatever the chunk sizes, contiguous across a mute (sequence jumps, muted audio is not in the time base),
