@@ -55,7 +55,8 @@ def make_utterance(rng: np.random.Generator, seconds: float = 3.0, sr: int = 160
     return audio.astype(np.float32), faps
 
 
-def make_corpus(folder: Path, n_utterances: int = 8, seed: int = 0, seconds: float = 3.0, speaker: str = "synth") -> Path:
+def make_corpus(folder: Path, n_utterances: int = 8, seed: int = 0, seconds: float = 3.0, speaker: str = "synth",
+                style: str = "speaking") -> Path:
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True, exist_ok=True)
     for k in range(n_utterances):
@@ -63,7 +64,7 @@ def make_corpus(folder: Path, n_utterances: int = 8, seed: int = 0, seconds: flo
         name = f"{speaker}_{k:02d}"
         save_wav(folder / f"{name}.wav", audio, 16000)
         write_fap_csv(folder / f"{name}.fap.csv", faps, PAPER_FAPS, 25.0)
-        (folder / f"{name}.json").write_text(json.dumps({"speaker": speaker, "language": "en", "style": "speaking"}))
+        (folder / f"{name}.json").write_text(json.dumps({"speaker": speaker, "language": "en", "style": style}))
     return folder
 
 

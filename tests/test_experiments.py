@@ -19,6 +19,8 @@ from mouthpiece.eval.experiments import (
     by_speaker,
     cross_validate,
     folds_of,
+    by_meta,
+    run_cross_condition,
     run_cross_speaker,
     run_sweep,
     segment,
@@ -122,6 +124,23 @@ def test_cross_speaker_matrix_has_held_out_figures_on_its_diagonal(speakers):
     ]
 
 
+def test_cross_condition_matrices_group_by_corpus_metadata(speakers):
+    """Paper Tables 5-7: one matrix per NAME.json key with two values (here style: alice sings, bob speaks),
+    the diagonal held out within the group; a key with one value (language) or none (sex) has no matrix."""
+    config = ExperimentConfig(n_states=4, n_iter=8, folds=2)
+    segments = [replace(o, meta={**o.meta, "style": "singing" if o.meta["speaker"] == "alice" else "speaking"})
+                for segs in speakers.values() for o in segs]
+    assert {g: len(v) for g, v in by_meta(segments, "style").items()} == {"singing": 6, "speaking": 6}
+    assert by_meta(segments, "sex") == {}
+    out = run_cross_condition(segments, config, quiet)
+    assert out["language"] == {"values": ["en"], "matrix": None} and out["sex"] == {"values": [], "matrix": None}
+    matrix = out["style"]["matrix"]
+    assert out["style"]["values"] == ["singing", "speaking"] and set(matrix) == {"singing", "speaking"}
+    held_out = cross_validate(by_meta(segments, "style")["singing"], config)["hmm"]
+    assert matrix["singing"]["singing"] == {m: held_out[m] for m in ("nmse", "r", "paper_mse")}
+    assert matrix["singing"]["speaking"] != matrix["speaking"]["speaking"]
+
+
 # -- the report from hand-made results ------------------------------------------------------------
 def summary(nmse, r, per_fap_r=None, per_fap_nmse=None, paper_mse=0.5):
     per_fap_r = per_fap_r or {f: r for f in ("51", "52", "59", "60")}
@@ -200,7 +219,7 @@ def experiment(tmp_path_factory):
     root = tmp_path_factory.mktemp("experiment")
     corpus = root / "corpus"
     make_corpus(corpus, 3, seed=11, seconds=6.0, speaker="alice")
-    make_corpus(corpus, 3, seed=12, seconds=6.0, speaker="bob")
+    make_corpus(corpus, 3, seed=12, seconds=6.0, speaker="bob", style="singing")  # two styles: Table 7
     out = root / "docs"
     assert main(["experiment", "--corpus", str(corpus), "-o", str(out), "--quick"]) == 0
     return out, json.loads((out / "results.json").read_text()), (out / "results.md").read_text()
@@ -212,6 +231,8 @@ SECTIONS = (
     "## Speakers",
     "## Held-out, speaker-dependent (paper Table 3), against the baselines",
     "## Cross-speaker (paper Table 4)",
+    "## Across style (paper Table 7), all speakers",
+    "## Across language, sex or style (paper Tables 5-7): too few groups in this corpus",
     "## Number of states (paper Table 8)",
     "## Covariance",
     "## Decoder and smoothing",

@@ -7,6 +7,8 @@ Every experiment trains on some utterances and scores on others it never saw:
   ridge / GMM baselines (smoothed with the same Gaussian, so
   that the comparison is of the mappings alone);
 - ``cross_speaker``: train on one speaker, test on another (Table 4);
+- ``conditions``: train on one language / sex / style, test on each (Tables 5-7), from ``NAME.json``'s
+  ``language``, ``sex`` and ``style``, over all speakers (a key with one value in the corpus has no matrix);
 - ``states``: number of states 4..64 (Table 8);
 - ``covariance``: full vs diagonal;
 - ``features``: the paper's 4 dims vs 13 MFCC + deltas;
@@ -157,23 +159,60 @@ def run_held_out(speakers: dict[str, list[Observations]], config: ExperimentConf
     return results
 
 
-def run_cross_speaker(speakers: dict[str, list[Observations]], config: ExperimentConfig, log: ProgressFn, max_speakers: int = 5) -> dict:
-    """Matrix train-speaker x test-speaker of pooled NMSE / r; the diagonal is held-out."""
-    ranked = sorted(speakers, key=lambda s: -sum(len(o) for o in speakers[s]))[:max_speakers]
+def cross_matrix(groups: dict[str, list[Observations]], config: ExperimentConfig, log: ProgressFn,
+                 max_groups: int = 5, what: str = "speaker") -> dict:
+    """Matrix train-group x test-group of pooled NMSE / r / paper MSE (the largest ``max_groups`` groups);
+    the diagonal is held out (k-fold within the group; left out for a group of one segment)."""
+    ranked = sorted(groups, key=lambda g: -sum(len(o) for o in groups[g]))[:max_groups]
     matrix: dict[str, dict[str, dict]] = {}
     for a in ranked:
         matrix[a] = {}
         for b in ranked:
             if a == b:
-                if len(speakers[a]) < 2:
+                if len(groups[a]) < 2:
                     continue
-                res = cross_validate(speakers[a], config)["hmm"]
+                res = cross_validate(groups[a], config)["hmm"]
             else:
-                preds = _hmm_predict(speakers[a], speakers[b], config)
-                res = _summary(pooled([o.visual for o in speakers[b]], preds, speakers[b][0].fap_ids))
+                preds = _hmm_predict(groups[a], groups[b], config)
+                res = _summary(pooled([o.visual for o in groups[b]], preds, groups[b][0].fap_ids))
             matrix[a][b] = {"nmse": res["nmse"], "r": res["r"], "paper_mse": res["paper_mse"]}
-        log(f"cross-speaker: trained on {a}")
+        log(f"cross-{what}: trained on {a}")
     return matrix
+
+
+def run_cross_speaker(speakers: dict[str, list[Observations]], config: ExperimentConfig, log: ProgressFn, max_speakers: int = 5) -> dict:
+    """Matrix train-speaker x test-speaker of pooled NMSE / r; the diagonal is held-out (paper Table 4)."""
+    return cross_matrix(speakers, config, log, max_speakers, "speaker")
+
+
+CONDITIONS = {"language": "Table 5", "sex": "Table 6", "style": "Table 7"}
+"""Corpus metadata (``NAME.json``) the paper compares models across, and the paper's table for each."""
+
+
+def by_meta(observations: Sequence[Observations], key: str) -> dict[str, list[Observations]]:
+    """Observations grouped by the value of ``meta[key]``; those without it are left out."""
+    groups: dict[str, list[Observations]] = defaultdict(list)
+    for o in observations:
+        value = o.meta.get(key)
+        if value not in (None, ""):
+            groups[str(value)].append(o)
+    return dict(groups)
+
+
+def run_cross_condition(segments: Sequence[Observations], config: ExperimentConfig, log: ProgressFn,
+                        keys: Sequence[str] = tuple(CONDITIONS)) -> dict:
+    """Per metadata key (language, sex, style: paper Tables 5-7), the train-group x test-group matrix over all
+    speakers' segments; a key with fewer than two values in the corpus gets the values seen and no matrix."""
+    out = {}
+    for key in keys:
+        groups = {g: segs for g, segs in by_meta(segments, key).items() if trainable(segs, config)}
+        values = sorted(by_meta(segments, key))
+        if len(groups) < 2:
+            log(f"cross-{key}: {len(values)} value(s) in the corpus ({', '.join(values) or 'none'}); needs two")
+            out[key] = {"values": values, "matrix": None}
+            continue
+        out[key] = {"values": values, "matrix": cross_matrix(groups, config, log, len(groups), key)}
+    return out
 
 
 def trainable(segments: Sequence[Observations], config: ExperimentConfig) -> bool:

@@ -13,10 +13,12 @@ from ..errors import InputError
 from ..features import FeatureConfig
 from ..training import load_corpus_observations
 from .experiments import (
+    CONDITIONS,
     ExperimentConfig,
     by_speaker,
     cross_validate,
     learning_curve,
+    run_cross_condition,
     run_cross_speaker,
     run_held_out,
     run_sweep,
@@ -54,6 +56,7 @@ def run_experiments(corpus: str | Path, out_dir: str | Path, quick: bool = False
     }}
     results["held_out"] = run_held_out(dependent, config, log)
     results["cross_speaker"] = run_cross_speaker(dependent, config, log, max_speakers=3 if quick else 5)
+    results["conditions"] = run_cross_condition([o for segs in everyone.values() for o in segs], config, log)
     results["states"] = run_sweep(dependent, config, "n_states", (4, 8, 16) if quick else (4, 8, 16, 32, 64), log)
     results["covariance"] = run_sweep(dependent, config, "covariance_type", ("full", "diag"), log)
     results["decoder"] = {
@@ -397,14 +400,34 @@ def render_held_out(held_out: dict) -> list[str]:
     return lines
 
 
-def render_cross_speaker(matrix: dict) -> list[str]:
+def render_matrix(title: str, matrix: dict, what: str) -> list[str]:
     names = list(matrix)
-    lines = ["## Cross-speaker (paper Table 4): NMSE, train speaker (rows) x test speaker (columns)", "",
+    lines = [f"## {title}: NMSE, train {what} (rows) x test {what} (columns)", "",
              "| train \\ test | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for a in names:
         cells = [f"{matrix[a][b]['nmse']:.3f}" if b in matrix[a] else "–" for b in names]
         lines.append(f"| {a} | " + " | ".join(cells) + " |")
     return lines + [""]
+
+
+def render_cross_speaker(matrix: dict) -> list[str]:
+    return render_matrix("Cross-speaker (paper Table 4)", matrix, "speaker")
+
+
+def render_conditions(conditions: dict) -> list[str]:
+    """Paper Tables 5-7 where the corpus has two values of the key, else a line saying what is missing."""
+    lines, missing = [], []
+    for key, res in conditions.items():
+        table = CONDITIONS.get(key, "")
+        if res["matrix"] is None:
+            seen = ", ".join(res["values"]) or "no value"
+            missing.append(f"- {key} ({table}): {seen} in this corpus; a matrix needs two (`\"{key}\"` in each "
+                           f"`NAME.json`)")
+        else:
+            lines += render_matrix(f"Across {key} (paper {table}), all speakers", res["matrix"], key)
+    if missing:
+        lines += ["## Across language, sex or style (paper Tables 5-7): too few groups in this corpus", "", *missing, ""]
+    return lines
 
 
 def _fap_list(results: dict) -> str:
@@ -433,6 +456,7 @@ def render_markdown(results: dict) -> str:
     lines += [""]
     lines += render_held_out(results["held_out"])
     lines += render_cross_speaker(results["cross_speaker"])
+    lines += render_conditions(results.get("conditions", {}))
     lines += render_table("Number of states (paper Table 8)", results["states"])
     lines += render_table("Covariance", results["covariance"])
     lines += render_table("Decoder and smoothing", results["decoder"])
