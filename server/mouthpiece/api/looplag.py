@@ -47,9 +47,6 @@ class LoopLagMonitor:
     def summary(self) -> dict[str, float]:
         return lag_summary(self.samples())
 
-    def reset(self) -> None:
-        self._count = 0
-
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
         while True:

@@ -260,7 +260,7 @@ class Registry:
             if entry is not None:
                 entries[name] = entry
         changed = entries.keys() != self._entries.keys() or any(e is not self._entries[k] for k, e in entries.items())
-        if changed:  # in place: callers may hold the dict (``self._entries[self.resolve(i)]``)
+        if changed:  # in place: a caller may be iterating over or holding the dict
             self._entries.clear()
             self._entries.update(entries)
 
@@ -323,15 +323,21 @@ class Registry:
             raise UnknownModelError(f"no model with id {model_id[:80]!r} (registered: {known})")
         return model_id
 
+    def _entry(self, model_id: str) -> _Entry:
+        """The entry of ``model_id`` (``""`` = the default), the index refreshed once."""
+        return self._entries[self.resolve(model_id)]
+
     def get(self, model_id: str) -> ModelInfo:
-        return self._entries[self.resolve(model_id)].info
+        return self._entry(model_id).info
 
     def bundle_path(self, model_id: str) -> Path:
-        return self._entries[self.resolve(model_id)].path
+        return self._entry(model_id).path
 
     async def get_bundle(self, model_id: str) -> Any:
         """The loaded bundle (cached after the first use; loaded off the event loop)."""
-        entry = self._entries[self.resolve(model_id)]
+        return await self._loaded_bundle(self._entry(model_id))
+
+    async def _loaded_bundle(self, entry: _Entry) -> Any:
         if entry.bundle is None:
             async with self._lock(entry.info.id):
                 if entry.bundle is None:
@@ -342,10 +348,9 @@ class Registry:
         """The model prepared for synthesis (``mouthpiece.synth.model.SynthesisModel``), cached per model."""
         from mouthpiece.synth.model import SynthesisModel  # noqa: PLC0415
 
-        model_id = self.resolve(model_id)
-        entry = self._entries[model_id]
+        entry = self._entry(model_id)
         if entry.model is None:
-            bundle = await self.get_bundle(model_id)
+            bundle = await self._loaded_bundle(entry)
             if entry.model is None:
                 entry.model = await asyncio.to_thread(SynthesisModel.from_bundle, bundle)
         return entry.model

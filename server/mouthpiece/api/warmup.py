@@ -7,9 +7,9 @@ Two costs would otherwise land on live streams:
   first client's first frames are late by that much (seconds on a fresh install). :func:`warm_up` runs one
   second of quiet noise through the default model on both engines' paths before the server reports ready.
 * **Full garbage collections.** After start-up the process holds a large heap of long-lived objects (numpy,
-  scipy, numba, onnxruntime, librosa, FastAPI). CPython's generation-2 collections walk all of it, and under
-  200 streams they ran every few seconds for 35-130 ms each, with every stream of the process stalled meanwhile
-  (measured with gc callbacks in benchmarks/ws_load.py's server: that was most of its p99 latency).
+  scipy, numba, onnxruntime, librosa, FastAPI). CPython's generation-2 collections walk all of it (35-130 ms
+  each, measured with gc callbacks), with every stream of the process stalled meanwhile: one 124 ms collection
+  fell inside a 40 s level of benchmarks/ws_load.py at 200 streams without the freeze, none with it.
   :func:`freeze_heap` collects once and moves everything that survived into the permanent generation
   (``gc.freeze``), so later collections visit only objects made while serving.
 """

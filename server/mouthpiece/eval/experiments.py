@@ -205,8 +205,9 @@ def run_cross_condition(segments: Sequence[Observations], config: ExperimentConf
     speakers' segments; a key with fewer than two values in the corpus gets the values seen and no matrix."""
     out = {}
     for key in keys:
-        groups = {g: segs for g, segs in by_meta(segments, key).items() if trainable(segs, config)}
-        values = sorted(by_meta(segments, key))
+        present = by_meta(segments, key)
+        values = sorted(present)
+        groups = {g: segs for g, segs in present.items() if trainable(segs, config)}
         if len(groups) < 2:
             log(f"cross-{key}: {len(values)} value(s) in the corpus ({', '.join(values) or 'none'}); needs two")
             out[key] = {"values": values, "matrix": None}

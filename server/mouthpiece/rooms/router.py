@@ -132,12 +132,15 @@ class ClassroomConnection:
     # ── receiving ──
 
     async def receive(self, timeout: float | None) -> pb.ClientMessage:
-        try:
-            async with asyncio.timeout(timeout):
-                message = await self.ws.receive()
-        except TimeoutError:
-            raise WireError(ErrorCode.IDLE_TIMEOUT, f"no message from the client for {timeout:g} s "
-                                                    f"(idle timeout before Join)") from None
+        if timeout is None:  # after Join (a listener sends nothing): no timeout context per message
+            message = await self.ws.receive()
+        else:
+            try:
+                async with asyncio.timeout(timeout):
+                    message = await self.ws.receive()
+            except TimeoutError:
+                raise WireError(ErrorCode.IDLE_TIMEOUT, f"no message from the client for {timeout:g} s "
+                                                        f"(idle timeout before Join)") from None
         if message["type"] == "websocket.disconnect":
             raise _Disconnected()
         data = message.get("bytes")
