@@ -252,7 +252,7 @@ def test_bad_frames(data, code, text) -> None:
     ({"protocol_version": 0}, E.PROTOCOL_VERSION, r"protocol_version is missing \(0\); this server speaks 1"),
     ({"protocol_version": 3}, E.PROTOCOL_VERSION, "protocol_version 3 is not supported"),
     ({"encoding": pb.SAMPLE_ENCODING_UNSPECIFIED}, E.UNSUPPORTED_ENCODING, "unspecified"),
-    ({"encoding": pb.SAMPLE_ENCODING_OPUS}, E.UNSUPPORTED_ENCODING, "OPUS is not supported yet"),
+    ({"encoding": 3}, E.UNSUPPORTED_ENCODING, "encoding 3 is unknown"),
     ({"encoding": 9}, E.UNSUPPORTED_ENCODING, "encoding 9 is unknown"),
     ({"sample_rate": 96000}, E.UNSUPPORTED_SAMPLE_RATE, "sample_rate 96000 Hz"),
     ({"fap_rate": float("nan")}, E.UNSUPPORTED_FAP_RATE, "fap_rate nan"),

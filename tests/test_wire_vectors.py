@@ -26,11 +26,20 @@ def _frames(msg: pb.ClientMessage | pb.ServerMessage) -> pb.FapFrames:
     return msg.faps if msg.WhichOneof("message") == "faps" else msg.participant_faps.faps
 
 
+def _decode(vec: dict, data: bytes):
+    """Decode as the server does: a ClientMessage's AudioChunk as the connection's encoding (Opus vectors say so)."""
+    if vec["envelope"] == "ClientMessage" and ("opus" in vec or "audio" in vec):
+        audio = vec.get("audio", {"encoding": "SAMPLE_ENCODING_OPUS", "sample_rate": 16000})
+        return codec.decode_client_message(data, encoding=pb.SampleEncoding.Value(audio["encoding"]),
+                                           sample_rate=audio["sample_rate"])
+    return DECODERS[vec["envelope"]](data)
+
+
 @pytest.mark.parametrize("vec", DOC["vectors"], ids=lambda v: v["name"])
 def test_vector_decodes_to_its_meaning_and_reencodes(vec: dict) -> None:
     data = (VECTORS / vec["file"]).read_bytes()
     assert len(data) == vec["size"]
-    msg = DECODERS[vec["envelope"]](data)
+    msg = _decode(vec, data)
     assert msg.WhichOneof("message") == vec["case"]
     assert json_format.MessageToDict(msg) == vec["json"]
     assert codec.encode_message(msg) == data
@@ -41,6 +50,17 @@ def test_vector_decodes_to_its_meaning_and_reencodes(vec: dict) -> None:
         chunk = msg.audio if vec["case"] == "audio" else msg.participant_audio.audio
         assert codec.unpack_pcm16(chunk.samples).tolist() == vec["pcm16"]
         assert codec.pack_pcm16(np.array(vec["pcm16"], dtype=np.int16)) == chunk.samples
+    if "opus" in vec:
+        from mouthpiece.wire import opus
+
+        chunk = msg.audio if vec["case"] == "audio" else msg.participant_audio.audio
+        meaning, packet = vec["opus"], chunk.samples
+        assert packet[0] == meaning["toc"]
+        assert opus.packet_samples(packet, 48000) == meaning["samples_48k"]
+        assert opus.packet_samples(packet, 16000) == meaning["samples_16k"]
+        assert bool(opus.libopus().opus_packet_has_lbrr(packet, len(packet))) == meaning["lbrr"]
+        decoded = opus.OpusStreamDecoder(16000).decode(packet)
+        assert len(decoded) == meaning["samples_16k"] and np.abs(decoded).max() > 0
     if "faps" in vec:
         meaning = vec["faps"]
         fmt = codec.FapFormat.from_pb(json_format.ParseDict(meaning["stream"], pb.FapStream()))
@@ -60,7 +80,7 @@ def test_vector_decodes_to_its_meaning_and_reencodes(vec: dict) -> None:
 def test_invalid_vector_raises_its_error(vec: dict) -> None:
     data = (VECTORS / vec["file"]).read_bytes()
     with pytest.raises(codec.WireError) as info:
-        msg = DECODERS[vec["envelope"]](data)
+        msg = _decode(vec, data)
         if "faps" in vec:
             fmt = codec.FapFormat.from_pb(json_format.ParseDict(vec["faps"]["stream"], pb.FapStream()))
             prev = vec["faps"]["previous"]

@@ -9,14 +9,16 @@ import {
 import {
   decodeClientMessage, decodeFapFrames, decodeServerMessage, encodeClientMessage, encodeFapFrames,
   encodeServerMessage, ErrorCode, FapDecoder, MAX_MESSAGE_BYTES, riceDecode, riceEncode, WireError,
-  zigzagDecode, zigzagEncode, type FapFrames,
+  SampleEncoding, zigzagDecode, zigzagEncode, type FapFrames,
 } from '../src/net/codec';
+import { opusHasLbrr, opusSamplesAt, parseOpusPacket } from '../src/net/opus';
 import { unpackPcm16 } from '../src/audio/pcm';
 
 const dir = join(import.meta.dirname, '..', '..', 'proto', 'vectors');
 interface FapMeta { stream: JsonValue; previous: number[] | null; quantised?: number[][]; values?: number[][] }
-interface Vector { name: string; file: string; envelope: 'ClientMessage' | 'ServerMessage'; case: string; json: JsonValue; faps?: FapMeta; pcm16?: number[] }
-interface Invalid { name: string; file: string; envelope: string; error: string; reason: string; faps?: FapMeta }
+interface OpusMeta { toc: number; samples_48k: number; samples_16k: number; frames: number; lbrr: boolean }
+interface Vector { name: string; file: string; envelope: 'ClientMessage' | 'ServerMessage'; case: string; json: JsonValue; faps?: FapMeta; pcm16?: number[]; opus?: OpusMeta }
+interface Invalid { name: string; file: string; envelope: string; error: string; reason: string; faps?: FapMeta; audio?: { encoding: string; sample_rate: number } }
 const meta = JSON.parse(readFileSync(join(dir, 'vectors.json'), 'utf8')) as { limits: Record<string, number>; vectors: Vector[]; invalid: Invalid[] };
 const camel = (s: string) => s.replace(/_([a-z])/g, (_m, c: string) => c.toUpperCase());
 const bytes = (f: string) => new Uint8Array(readFileSync(join(dir, f)));
@@ -28,6 +30,16 @@ function fapFramesOf(msg: ReturnType<typeof decodeServerMessage>): FapFrames | u
   return undefined;
 }
 
+function checkOpus(packet: Uint8Array, want: OpusMeta): void {
+  const info = parseOpusPacket(packet);
+  if (typeof info === 'string') throw new Error(info);
+  expect(info.toc).toBe(want.toc);
+  expect(info.samples48k).toBe(want.samples_48k);
+  expect(opusSamplesAt(info, 16000)).toBe(want.samples_16k);
+  expect(info.frames).toBe(want.frames);
+  expect(opusHasLbrr(info, packet)).toBe(want.lbrr);
+}
+
 describe('golden vectors', () => {
   it('agree with our limits', () => {
     expect(meta.limits.max_message_bytes).toBe(MAX_MESSAGE_BYTES);
@@ -37,7 +49,8 @@ describe('golden vectors', () => {
   it.each(meta.vectors.map((v) => [v.name, v] as const))('%s decodes to its meaning and re-encodes byte-identically', (_name, v) => {
     const data = bytes(v.file);
     if (v.envelope === 'ClientMessage') {
-      const msg = decodeClientMessage(data);
+      const msg = decodeClientMessage(data, v.opus ? { encoding: SampleEncoding.OPUS, sampleRate: 16000 } : undefined);
+      if (v.opus && msg.message.case === 'audio') checkOpus(msg.message.value.samples, v.opus);
       expect(msg.message.case).toBe(camel(v.case));
       expect(toJson(ClientMessageSchema, msg)).toEqual(v.json);
       expect(encodeClientMessage(msg)).toEqual(data);
@@ -49,6 +62,7 @@ describe('golden vectors', () => {
       expect(toJson(ServerMessageSchema, msg)).toEqual(v.json);
       expect(encodeServerMessage(msg)).toEqual(data);
       expect(encodeServerMessage(fromJson(ServerMessageSchema, v.json))).toEqual(data);
+      if (v.opus && msg.message.case === 'participantAudio') checkOpus(msg.message.value.audio!.samples, v.opus);
       if (v.pcm16 && msg.message.case === 'participantAudio') expect(Array.from(unpackPcm16(msg.message.value.audio!.samples))).toEqual(v.pcm16);
       if (v.faps) {
         const frames = fapFramesOf(msg)!;
@@ -72,7 +86,10 @@ describe('golden vectors', () => {
     const data = bytes(v.file);
     const expected = ErrorCode[v.error as keyof typeof ErrorCode];
     const run = () => {
-      if (v.envelope === 'ClientMessage') return decodeClientMessage(data);
+      if (v.envelope === 'ClientMessage') {
+        const audio = v.audio ? { encoding: SampleEncoding[v.audio.encoding.replace('SAMPLE_ENCODING_', '') as keyof typeof SampleEncoding], sampleRate: v.audio.sample_rate } : undefined;
+        return decodeClientMessage(data, audio);
+      }
       const msg = decodeServerMessage(data);
       if (v.faps) {
         const stream = fromJson(FapStreamSchema, v.faps.stream);

@@ -167,6 +167,34 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
     add("server_presence_joined_latency", pb.ServerMessage(presence=pb.Presence(
         event=pb.Presence.EVENT_JOINED, participant=lat_student)))
 
+    # Opus (Hello.encoding = SAMPLE_ENCODING_OPUS, added compatibly): one packet per AudioChunk, relayed as is.
+    # The packets are constants (libopus 1.6.1 through PyAV, voip, 24 / 16 kbit/s, FEC on, from a 180 Hz
+    # harmonic tone): encoders are free to differ, so the vectors pin bytes, not an encoder. ``opus`` gives what
+    # the packet says without decoding it (RFC 6716 §3.1 TOC: samples at 48 and 16 kHz, frames; LBRR = FEC present).
+    add("client_hello_opus", codec.hello(sample_rate=48000, fap_rate=25.0, encoding=pb.SAMPLE_ENCODING_OPUS,
+                                         fap_batch_ms=200.0))
+    for name, seq, hexdata in (("client_audio_opus_first", 0, OPUS_FIRST), ("client_audio_opus_fec", 1, OPUS_FEC),
+                               ("client_audio_opus_60ms", 2, OPUS_60MS)):
+        packet = bytes.fromhex(hexdata)
+        add(name, codec.audio_chunk(seq, packet), opus=_opus_meta(packet))
+    # code 3 (RFC 6716 §3.2.5) by hand: the two 20 ms packets above as one 40 ms packet, VBR, 3 bytes of padding
+    first, fec = bytes.fromhex(OPUS_FIRST), bytes.fromhex(OPUS_FEC)
+    assert first[0] == fec[0] and len(first) - 1 < 252
+    code3 = bytes([first[0] | 3, 0x80 | 0x40 | 2, 3, len(first) - 1]) + first[1:] + fec[1:] + bytes(3)
+    add("client_audio_opus_code3_vbr_padded", codec.audio_chunk(3, code3), opus=_opus_meta(code3))
+    opus_ready = pb.Ready()
+    opus_ready.CopyFrom(batched)
+    opus_ready.encoding = pb.SAMPLE_ENCODING_OPUS
+    add("server_ready_opus", pb.ServerMessage(ready=opus_ready))
+    packet = bytes.fromhex(OPUS_FEC)
+    add("server_participant_audio_opus", pb.ServerMessage(participant_audio=pb.ParticipantAudio(
+        participant=1, audio=pb.AudioChunk(sequence=1, samples=packet), first_sample=320)), opus=_opus_meta(packet))
+    opus_teacher = pb.Participant()
+    opus_teacher.CopyFrom(lat_teacher)
+    opus_teacher.audio_encoding = pb.SAMPLE_ENCODING_OPUS
+    add("server_room_state_opus", pb.ServerMessage(room_state=pb.RoomState(
+        room="physics-101", participant_id=8, participants=[opus_teacher, lat_student])))
+
     # ── invalid: a decoder must raise the named error ──
     E = codec.ErrorCode
     rng = np.random.default_rng(5)
@@ -183,8 +211,8 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
         E.PROTOCOL_VERSION, "Hello.protocol_version 2")
     bad("invalid_hello_no_version", "ClientMessage", codec.encode_message(codec.hello(protocol_version=0)),
         E.PROTOCOL_VERSION, "Hello.protocol_version missing")
-    bad("invalid_hello_opus", "ClientMessage", codec.encode_message(codec.hello(encoding=pb.SAMPLE_ENCODING_OPUS)),
-        E.UNSUPPORTED_ENCODING, "OPUS is reserved, not accepted yet")
+    bad("invalid_hello_unknown_encoding", "ClientMessage", codec.encode_message(codec.hello(encoding=3)),
+        E.UNSUPPORTED_ENCODING, "encoding 3 is not a SampleEncoding")
     bad("invalid_hello_no_encoding", "ClientMessage",
         codec.encode_message(codec.hello(encoding=pb.SAMPLE_ENCODING_UNSPECIFIED)), E.UNSUPPORTED_ENCODING,
         "encoding unspecified")
@@ -210,6 +238,19 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
     bad("invalid_join_role", "ClientMessage", codec.encode_message(pb.ClientMessage(join=pb.Join(
         room="r", display_name="x"))), E.BAD_MESSAGE, "role unspecified")
     bad("invalid_server_empty", "ServerMessage", b"", E.BAD_MESSAGE, "zero-length frame")
+    opus_enc = {"encoding": "SAMPLE_ENCODING_OPUS", "sample_rate": 16000}
+
+    def bad_opus(name: str, packet: bytes, error: codec.ErrorCode, reason: str) -> None:
+        data = codec.encode_message(pb.ClientMessage(audio=pb.AudioChunk(sequence=4, samples=packet)))
+        bad(name, "ClientMessage", data, error, reason, audio=opus_enc)
+
+    bad_opus("invalid_audio_opus_empty", b"", E.BAD_MESSAGE, "no packet")
+    bad_opus("invalid_audio_opus_no_frames", b"\x4b\x00", E.BAD_MESSAGE, "TOC code 3 with a frame count of 0")
+    bad_opus("invalid_audio_opus_over_120ms", bytes([0x4B, 0x07]) + b"\x00" * 70, E.BAD_MESSAGE,
+             "TOC code 3: 7 frames x 20 ms = 140 ms > 120 ms")
+    bad_opus("invalid_audio_opus_code1_odd", bytes([0x49]) + b"\x00" * 9, E.BAD_MESSAGE,
+             "TOC code 1 (two equal frames) with an odd payload length")
+    bad_opus("invalid_audio_opus_stereo", bytes([0x4C]) + b"\x00" * 40, E.BAD_MESSAGE, "TOC stereo bit set")
 
     good = codec.encode_fap_frames(q[:5], first_frame=0, previous=None)
 
@@ -240,6 +281,25 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
              codec.encode_fap_frames(q[5:], first_frame=5, previous=q[4]),
              "delta message decoded without a previous frame (fresh decoder must skip, strict decode raises)")
     return valid, invalid
+
+
+OPUS_FIRST = ("48825a910346def67e0ad89af5707ef6cdb1d7597e75fa3bca49c3853a1bf5ef1034090e4862d1d6e8b51c68bdbd52c08e65f"
+              "d6e66e487b6accffcf258e91680")
+OPUS_FEC = ("48c39b5a1cfaebe4be6674e397bd8571562ef54e6e43bf97deaac43daa3b2608d41776668c6af504434d44a0d3ad1c6d0d156afd"
+            "498a9550e0b4e2dfb2a3d8665e8de4091f47935fc8ef771422c64e7c08665b84f1c31bc0")
+OPUS_60MS = ("58e7ac565a19992b2d8101949711c41e0b2a3141ffc7fcc9e246cb1d4f2d3ac785c65d630ff914288dd3ad923d7d7d0d85557eef4"
+             "23fd70640eae54f67e53de370a72f2ac2cc1239b04867cf122c220a7bea0864936c90008e02adefaec29056bee47bb6bc5c1570")
+
+
+def _opus_meta(packet: bytes) -> dict:
+    """What a receiver can read from an Opus packet without decoding it, and its samples decoded at 16 kHz."""
+    from mouthpiece.wire import opus
+
+    lib = opus.libopus()
+    return {"toc": packet[0], "samples_48k": opus.packet_samples(packet, 48000),
+            "samples_16k": opus.packet_samples(packet, 16000),
+            "frames": packet[0] & 3 and (2 if packet[0] & 3 in (1, 2) else packet[1] & 0x3F) or 1,
+            "lbrr": bool(lib.opus_packet_has_lbrr(packet, len(packet)))}
 
 
 def _bits_used(frames: pb.FapFrames, n_faps: int) -> int:

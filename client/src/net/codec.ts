@@ -7,6 +7,7 @@ import {
   type AudioChunk, type ClientMessage, type FapFrames, type FapStream, type Hello, type Participant, type Presence,
   type ServerMessage, Presence_Event,
 } from './gen/mouthpiece/v1/stream_pb';
+import { MAX_OPUS_PACKET_BYTES, opusSamplesAt, parseOpusPacket } from './opus';
 
 export { ErrorCode, SampleEncoding, Role, Presence_Event as PresenceEvent };
 export type { AudioChunk, ClientMessage, ServerMessage, FapFrames, FapStream, Hello, Participant, Presence };
@@ -57,11 +58,13 @@ export function encodeServerMessage(msg: ServerMessage): Uint8Array {
   return toBinary(ServerMessageSchema, msg);
 }
 
-/** Bytes of one frame -> a validated ClientMessage (the client uses it for tests and loopback tools). */
-export function decodeClientMessage(data: Uint8Array): ClientMessage {
+/** Bytes of one frame -> a validated ClientMessage (the client uses it for tests and loopback tools). `audio`: the
+ * connection's encoding (its Hello) and the rate it decodes at; AudioChunks are checked as PCM16LE or Opus. */
+export function decodeClientMessage(data: Uint8Array, audio: { encoding: SampleEncoding; sampleRate: number } = { encoding: SampleEncoding.PCM16LE, sampleRate: 16000 }): ClientMessage {
   const msg = parse<ClientMessage>(ClientMessageSchema, data, 'ClientMessage');
   const m = msg.message;
   if (m.case === 'hello') validateHello(m.value);
+  else if (m.case === 'audio' && audio.encoding === SampleEncoding.OPUS) validateOpusChunk(m.value.sequence, m.value.samples, audio.sampleRate);
   else if (m.case === 'audio') validateAudioSamples(m.value.sequence, m.value.samples.length);
   else if (m.case === 'join') {
     if (!/^[A-Za-z0-9_-]{1,64}$/.test(m.value.room)) throw new WireError(ErrorCode.BAD_MESSAGE, `Join.room ${JSON.stringify(m.value.room.slice(0, 80))} must be 1-64 characters of A-Z a-z 0-9 _ -`);
@@ -86,7 +89,7 @@ export function decodeServerMessage(data: Uint8Array): ServerMessage {
 export function validateHello(h: Hello): void {
   if (h.protocolVersion === 0) throw new WireError(ErrorCode.PROTOCOL_VERSION, `Hello.protocol_version is missing (0); this side speaks ${PROTOCOL_VERSION}`);
   if (h.protocolVersion !== PROTOCOL_VERSION) throw new WireError(ErrorCode.PROTOCOL_VERSION, `Hello.protocol_version ${h.protocolVersion} is not supported; this side speaks ${PROTOCOL_VERSION}`);
-  if (h.encoding !== SampleEncoding.PCM16LE) throw new WireError(ErrorCode.UNSUPPORTED_ENCODING, `Hello.encoding ${SampleEncoding[h.encoding] ?? h.encoding} is not supported; send SAMPLE_ENCODING_PCM16LE`);
+  if (h.encoding !== SampleEncoding.PCM16LE && h.encoding !== SampleEncoding.OPUS) throw new WireError(ErrorCode.UNSUPPORTED_ENCODING, `Hello.encoding ${SampleEncoding[h.encoding] ?? h.encoding} is unknown; send SAMPLE_ENCODING_PCM16LE (1) or SAMPLE_ENCODING_OPUS (2)`);
   if (h.sampleRate && (h.sampleRate < MIN_SAMPLE_RATE || h.sampleRate > MAX_SAMPLE_RATE)) throw new WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE, `Hello.sample_rate ${h.sampleRate} Hz is outside ${MIN_SAMPLE_RATE}..${MAX_SAMPLE_RATE} Hz (or 0)`);
   if (!Number.isFinite(h.fapRate) || h.fapRate < 0 || h.fapRate > MAX_FAP_RATE) throw new WireError(ErrorCode.UNSUPPORTED_FAP_RATE, `Hello.fap_rate ${h.fapRate} is outside 0..${MAX_FAP_RATE} fps`);
   if (h.fapBatchMs !== undefined && !(Number.isFinite(h.fapBatchMs) && h.fapBatchMs >= 0 && h.fapBatchMs <= MAX_FAP_BATCH_MS)) {
@@ -98,6 +101,18 @@ function validateAudioSamples(sequence: number, nBytes: number): void {
   if (nBytes === 0) throw new WireError(ErrorCode.BAD_MESSAGE, `AudioChunk ${sequence} has no samples`);
   if (nBytes % 2) throw new WireError(ErrorCode.BAD_MESSAGE, `AudioChunk ${sequence} has ${nBytes} bytes; PCM16 needs an even byte count`);
   if (nBytes / 2 > MAX_AUDIO_CHUNK_SAMPLES) throw new WireError(ErrorCode.MESSAGE_TOO_LARGE, `AudioChunk ${sequence} has ${nBytes / 2} samples; at most ${MAX_AUDIO_CHUNK_SAMPLES}`);
+}
+
+/** One mono Opus packet of 2.5-120 ms whose frame layout parses (what the server checks before decoding it). */
+export function validateOpusChunk(sequence: number, packet: Uint8Array, sampleRate: number, maxSamples = MAX_AUDIO_CHUNK_SAMPLES): number {
+  if (packet.length === 0) throw new WireError(ErrorCode.BAD_MESSAGE, `AudioChunk ${sequence} is empty; an Opus chunk holds one packet (>= 1 byte)`);
+  if (packet.length > MAX_OPUS_PACKET_BYTES) throw new WireError(ErrorCode.MESSAGE_TOO_LARGE, `AudioChunk ${sequence} is ${packet.length} bytes; an Opus packet has at most ${MAX_OPUS_PACKET_BYTES}`);
+  const info = parseOpusPacket(packet);
+  if (typeof info === 'string') throw new WireError(ErrorCode.BAD_MESSAGE, `AudioChunk ${sequence} (${packet.length} bytes starting ${hex(packet)}) is not an Opus packet: ${info}`);
+  if (info.stereo) throw new WireError(ErrorCode.BAD_MESSAGE, `AudioChunk ${sequence} is a stereo Opus packet; the stream is mono`);
+  const n = opusSamplesAt(info, sampleRate);
+  if (n > maxSamples) throw new WireError(ErrorCode.MESSAGE_TOO_LARGE, `AudioChunk ${sequence} decodes to ${n} samples; at most ${maxSamples}`);
+  return n;
 }
 
 /** A FapStream is usable: ids 1..68 unique, one unit and one positive integer step per id, positive time base. */
@@ -119,8 +134,8 @@ export function checkFapStream(s: FapStream | undefined): asserts s is FapStream
 // ───────────── builders ─────────────
 
 /** `fapBatchMs`: FAP frames the server holds per message, in ms (undefined = the server's default, 0 = none). */
-export function helloMessage(opts: { modelId?: string; sampleRate: number; fapRate?: number; fapBatchMs?: number }): ClientMessage {
-  const hello = create(HelloSchema, { protocolVersion: PROTOCOL_VERSION, modelId: opts.modelId ?? '', sampleRate: opts.sampleRate, encoding: SampleEncoding.PCM16LE, fapRate: opts.fapRate ?? 0 });
+export function helloMessage(opts: { modelId?: string; sampleRate: number; fapRate?: number; fapBatchMs?: number; encoding?: SampleEncoding }): ClientMessage {
+  const hello = create(HelloSchema, { protocolVersion: PROTOCOL_VERSION, modelId: opts.modelId ?? '', sampleRate: opts.sampleRate, encoding: opts.encoding ?? SampleEncoding.PCM16LE, fapRate: opts.fapRate ?? 0 });
   if (opts.fapBatchMs !== undefined) hello.fapBatchMs = opts.fapBatchMs;
   return create(ClientMessageSchema, { message: { case: 'hello', value: hello } });
 }

@@ -1,4 +1,4 @@
-"""WebSocket ``/ws/synthesize``: PCM16 audio in, FAP frames out (wire format: proto/mouthpiece/v1).
+"""WebSocket ``/ws/synthesize``: PCM16 or Opus audio in (decoded by ``wire.hello.AudioDecoder``), FAP frames out (wire format: proto/mouthpiece/v1).
 
 Two engines (``Settings.engine``), the same wire behaviour:
 
@@ -141,7 +141,7 @@ class Connection:
         self.sender: asyncio.Task | None = None
         self.session = None
         self.encoder: codec.FapEncoder | None = None
-        self.expected_seq = 0
+        self.audio = None  # wire.hello.AudioDecoder after Hello: PCM16LE or Opus → samples, sequence rules
         self.model_id = ""
         self.frames_out = 0
         self.bytes_in = 0
@@ -186,7 +186,10 @@ class Connection:
             if len(data) > self.settings.max_message_bytes:
                 raise WireError(ErrorCode.MESSAGE_TOO_LARGE, f"message of {len(data)} bytes exceeds the limit "
                                                              f"of {self.settings.max_message_bytes} bytes")
-        return codec.decode_client_message(data, max_audio_samples=self.settings.max_audio_chunk_samples)
+        audio = self.audio
+        return codec.decode_client_message(data, max_audio_samples=self.settings.max_audio_chunk_samples,
+                                           encoding=audio.encoding if audio else pb.SAMPLE_ENCODING_PCM16LE,
+                                           sample_rate=audio.sample_rate if audio else 16000)
 
     def _check_idle(self) -> None:
         """The idle timer fired: end the conversation if it has been waiting for a message for too long."""
@@ -385,13 +388,14 @@ class Connection:
         session, fmt, ready = opened.session, opened.fmt, opened.ready
         self.session, self.model_id = session, model_id
         self.encoder = codec.FapEncoder(fmt)
+        self.audio = opened.audio_decoder()
         self.batcher = FrameBatcher(opened.frames_per_message, len(model.fap_ids))
         data = codec.encode_message(pb.ServerMessage(ready=ready))
         await self.ws.send_bytes(data)
         self.bytes_out += len(data)
         log.info("session started", extra={"fields": {
             "model": model_id, "fap_rate": fmt.fap_rate, "latency_ms": round(session.latency_ms, 1),
-            "fap_batch_ms": round(ready.fap_batch_ms, 1),
+            "fap_batch_ms": round(ready.fap_batch_ms, 1), "encoding": pb.SampleEncoding.Name(ready.encoding),
             "engine": "batch" if self.batched else "session", "client": _client(self.ws)}})
 
     def _make_stream(self, model, output_rate: float):
@@ -411,8 +415,7 @@ class Connection:
         self._backlog.clear()
 
     async def on_audio(self, chunk: pb.AudioChunk) -> None:
-        self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
-        samples = codec.unpack_pcm16(chunk.samples)
+        samples = self.audio.decode(chunk)
         if self.batched:
             if self._drainer is not None or self._fatal is not None:
                 await self.wait_backlog()  # the client is behind: read no more audio until it catches up

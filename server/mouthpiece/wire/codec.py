@@ -65,6 +65,7 @@ __all__ = [
     "validate_audio_chunk",
     "validate_join",
     "expect_sequence",
+    "sequence_gap",
     "hello",
     "audio_chunk",
     "end",
@@ -89,6 +90,8 @@ MAX_QUANTISED = (1 << 30) - 1
 MIN_SAMPLE_RATE, MAX_SAMPLE_RATE = 8000, 48000
 MAX_FAP_RATE = 200.0
 MAX_FAP_BATCH_MS = 1000.0
+AUDIO_ENCODINGS = (pb.SAMPLE_ENCODING_PCM16LE, pb.SAMPLE_ENCODING_OPUS)
+"""What ``Hello.encoding`` may choose: PCM16LE samples, or one Opus packet per AudioChunk (``wire.opus``)."""
 """Largest Hello.fap_batch_ms: FAP frames held per message, in ms of frames."""
 _RICE_K_BITS = 5
 _MAX_RICE_K = (1 << _RICE_K_BITS) - 1
@@ -677,11 +680,9 @@ def validate_hello(msg: pb.Hello) -> pb.Hello:
     if msg.encoding == pb.SAMPLE_ENCODING_UNSPECIFIED:
         raise WireError(ErrorCode.UNSUPPORTED_ENCODING,
                         "Hello.encoding is unspecified; send SAMPLE_ENCODING_PCM16LE")
-    if msg.encoding == pb.SAMPLE_ENCODING_OPUS:
-        raise WireError(ErrorCode.UNSUPPORTED_ENCODING,
-                        "Hello.encoding SAMPLE_ENCODING_OPUS is not supported yet; send SAMPLE_ENCODING_PCM16LE")
-    if msg.encoding != pb.SAMPLE_ENCODING_PCM16LE:
-        raise WireError(ErrorCode.UNSUPPORTED_ENCODING, f"Hello.encoding {msg.encoding} is unknown")
+    if msg.encoding not in AUDIO_ENCODINGS:
+        raise WireError(ErrorCode.UNSUPPORTED_ENCODING, f"Hello.encoding {msg.encoding} is unknown; send "
+                                                        f"SAMPLE_ENCODING_PCM16LE (1) or SAMPLE_ENCODING_OPUS (2)")
     if msg.sample_rate and not MIN_SAMPLE_RATE <= msg.sample_rate <= MAX_SAMPLE_RATE:
         raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE, f"Hello.sample_rate {msg.sample_rate} Hz is "
                         f"outside {MIN_SAMPLE_RATE}..{MAX_SAMPLE_RATE} Hz (or 0 for the model's rate)")
@@ -699,8 +700,18 @@ def validate_hello(msg: pb.Hello) -> pb.Hello:
     return msg
 
 
-def validate_audio_chunk(msg: pb.AudioChunk, *, max_samples: int = MAX_AUDIO_CHUNK_SAMPLES) -> pb.AudioChunk:
-    """Check an AudioChunk of PCM16LE samples (even, non-zero length, ≤ ``max_samples``)."""
+def validate_audio_chunk(msg: pb.AudioChunk, *, max_samples: int = MAX_AUDIO_CHUNK_SAMPLES,
+                         encoding: int = pb.SAMPLE_ENCODING_PCM16LE, sample_rate: int = 16000) -> pb.AudioChunk:
+    """Check an AudioChunk: PCM16LE samples (even, non-zero length, ≤ ``max_samples``), or with ``encoding`` OPUS
+    one mono Opus packet of 2.5-120 ms (its TOC parsed by libopus) of ≤ ``max_samples`` at ``sample_rate``."""
+    if encoding == pb.SAMPLE_ENCODING_OPUS:
+        from mouthpiece.wire.opus import packet_samples
+
+        n = packet_samples(msg.samples, sample_rate, sequence=msg.sequence)
+        if n > max_samples:
+            raise WireError(ErrorCode.MESSAGE_TOO_LARGE,
+                            f"AudioChunk {msg.sequence} decodes to {n} samples; at most {max_samples}")
+        return msg
     n = len(msg.samples)
     if n == 0:
         raise WireError(ErrorCode.BAD_MESSAGE, f"AudioChunk {msg.sequence} has no samples")
@@ -735,15 +746,26 @@ def expect_sequence(expected: int, chunk: pb.AudioChunk) -> int:
     return expected + 1
 
 
+def sequence_gap(expected: int, chunk: pb.AudioChunk) -> int:
+    """Opus streams: how many chunks were skipped before ``chunk`` (they are concealed); a chunk from the past
+    (a repeat or a reordering) is OUT_OF_ORDER."""
+    if chunk.sequence < expected:
+        raise WireError(ErrorCode.OUT_OF_ORDER,
+                        f"AudioChunk.sequence {chunk.sequence} received, expected {expected} or later")
+    return chunk.sequence - expected
+
+
 def decode_client_message(data: bytes | bytearray | memoryview | str, *,
-                          max_audio_samples: int = MAX_AUDIO_CHUNK_SAMPLES) -> pb.ClientMessage:
-    """Bytes of one WebSocket frame → a validated ClientMessage, or WireError."""
+                          max_audio_samples: int = MAX_AUDIO_CHUNK_SAMPLES,
+                          encoding: int = pb.SAMPLE_ENCODING_PCM16LE, sample_rate: int = 16000) -> pb.ClientMessage:
+    """Bytes of one WebSocket frame → a validated ClientMessage, or WireError. ``encoding``/``sample_rate``: what
+    the connection's Hello chose (AudioChunks are checked as PCM16LE or as Opus packets at that rate)."""
     msg = _parse(pb.ClientMessage, data, "ClientMessage")
     case = msg.WhichOneof("message")
     if case == "hello":
         validate_hello(msg.hello)
     elif case == "audio":
-        validate_audio_chunk(msg.audio, max_samples=max_audio_samples)
+        validate_audio_chunk(msg.audio, max_samples=max_audio_samples, encoding=encoding, sample_rate=sample_rate)
     elif case == "join":
         validate_join(msg.join)
     return msg

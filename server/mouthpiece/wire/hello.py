@@ -8,6 +8,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from mouthpiece.errors import InputError
 from mouthpiece.synth import StreamSession, SynthesisModel
 from mouthpiece.wire import codec
@@ -48,6 +50,49 @@ class OpenedStream:
     def sample_rate(self) -> int:
         return int(self.ready.sample_rate)
 
+    @property
+    def encoding(self) -> int:
+        return int(self.ready.encoding)
+
+    def audio_decoder(self) -> AudioDecoder:
+        """This stream's AudioChunk payload → int16 samples at ``sample_rate`` (PCM16LE or Opus)."""
+        return AudioDecoder(self.encoding, self.sample_rate)
+
+
+class AudioDecoder:
+    """One stream's AudioChunks → int16 samples at the model rate, with the sequence rules of its encoding.
+
+    PCM16LE: sequence numbers without gaps (else OUT_OF_ORDER). Opus: a forward gap is concealed by the
+    decoder (``wire.opus.OpusStreamDecoder``), a chunk from the past is OUT_OF_ORDER.
+    """
+
+    def __init__(self, encoding: int, sample_rate: int) -> None:
+        self.encoding, self.sample_rate = int(encoding), int(sample_rate)
+        self.expected_seq = 0
+        self.opus = None
+        if self.encoding == pb.SAMPLE_ENCODING_OPUS:
+            from mouthpiece.wire.opus import OpusStreamDecoder
+
+            self.opus = OpusStreamDecoder(self.sample_rate)
+
+    def skip(self, chunk: pb.AudioChunk) -> None:
+        """A chunk that is not synthesised (rooms: sent while muted): the sequence rules only, no concealment
+        of it later (Opus: the decoder resumes at the next decoded packet as after a loss)."""
+        if self.opus is None:
+            self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
+        else:
+            codec.sequence_gap(self.expected_seq, chunk)
+            self.expected_seq = chunk.sequence + 1
+
+    def decode(self, chunk: pb.AudioChunk) -> np.ndarray:
+        if self.opus is None:
+            self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
+            return codec.unpack_pcm16(chunk.samples)
+        lost = codec.sequence_gap(self.expected_seq, chunk)
+        samples = self.opus.decode(chunk.samples, lost=lost, sequence=chunk.sequence)
+        self.expected_seq = chunk.sequence + 1
+        return samples
+
 
 def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_name: str,
                 max_audio_chunk_samples: int,
@@ -66,7 +111,19 @@ def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_
     """
     config = model.feature_config
     sr = int(config.sr)
-    if hello.sample_rate not in (0, sr):
+    if hello.encoding == pb.SAMPLE_ENCODING_OPUS:
+        # Opus packets decode at any of libopus' rates, whatever rate the client encoded from: the server decodes
+        # at the model's rate (Ready.sample_rate, the FAP time base). Hello.sample_rate is the encoder's input rate.
+        from mouthpiece.wire.opus import OPUS_SAMPLE_RATES
+
+        if sr not in OPUS_SAMPLE_RATES:
+            raise WireError(ErrorCode.UNSUPPORTED_ENCODING, f"model {model_id!r} runs at {sr} Hz, which Opus "
+                                                            f"cannot decode to; send SAMPLE_ENCODING_PCM16LE")
+        if hello.sample_rate not in (0, *OPUS_SAMPLE_RATES):
+            raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE,
+                            f"Hello.sample_rate {hello.sample_rate} Hz is not an Opus rate {OPUS_SAMPLE_RATES} "
+                            f"(or 0)")
+    elif hello.sample_rate not in (0, sr):
         raise WireError(ErrorCode.UNSUPPORTED_SAMPLE_RATE,
                         f"Hello.sample_rate {hello.sample_rate} Hz: model {model_id!r} runs at {sr} Hz; "
                         f"resample on the client (or send 0 to use the model's rate)")
@@ -87,7 +144,7 @@ def open_stream(model: SynthesisModel, hello: pb.Hello, *, model_id: str, model_
     fap_rate = feature_rate / step
     frames = batch_frames(hello.fap_batch_ms if hello.HasField("fap_batch_ms") else fap_batch_ms, fap_rate)
     ready = pb.Ready(protocol_version=codec.PROTOCOL_VERSION, model_id=model_id, model_name=model_name,
-                     sample_rate=sr, encoding=pb.SAMPLE_ENCODING_PCM16LE, feature_rate=feature_rate,
+                     sample_rate=sr, encoding=hello.encoding, feature_rate=feature_rate,
                      algorithmic_latency_samples=int(session.latency_samples), faps=fmt.to_pb(),
                      max_audio_chunk_samples=max_audio_chunk_samples,
                      fap_batch_ms=0.0 if frames == 1 else frames * 1000.0 / fap_rate)
