@@ -17,7 +17,7 @@ with ``decode_fec = 0`` and treats an empty packet as end of stream, so it can e
 ``tests/test_opus.py`` checks that both decode the same packets to the same samples.
 
 Encoding (Python side: tests, benchmarks, command-line clients): :func:`encode_opus` with PyAV's libopus
-encoder (``application=voip``, 20 ms frames, FEC on).
+encoder (20 ms frames; ``application`` voip with FEC, or lowdelay = CELT only, see ``APPLICATIONS``).
 """
 
 from __future__ import annotations
@@ -188,13 +188,21 @@ class OpusStreamDecoder:
         return out
 
 
-def encode_opus(samples: np.ndarray, sample_rate: int = 16000, *, bitrate: int = 24000, frame_ms: int = 20,
-                fec: bool = True, packet_loss_percent: int = 10) -> list[bytes]:
-    """Mono int16 (or float in [-1, 1]) samples → Opus packets with PyAV's libopus encoder (VBR, voip).
+APPLICATIONS = ("voip", "audio", "lowdelay")
+"""libopus applications: ``voip`` / ``audio`` code speech with SILK (or hybrid) and can carry in-band FEC;
+``lowdelay`` is CELT only (band energies coded explicitly, no FEC, 2.5 ms look-ahead). The face model's MFCCs
+follow CELT far better: r 0.98 against 0.76 for voip at 24 kbit/s (``benchmarks/opus_fidelity.py``)."""
 
-    The last partial frame is padded by the encoder; the decoded stream starts with the encoder's look-ahead
-    (``encoder_delay_samples``) of near-silence, as every Opus stream does.
+
+def encode_opus(samples: np.ndarray, sample_rate: int = 16000, *, bitrate: int = 24000, frame_ms: int = 20,
+                fec: bool = True, packet_loss_percent: int = 10, application: str = "voip") -> list[bytes]:
+    """Mono int16 (or float in [-1, 1]) samples → Opus packets with PyAV's libopus encoder (VBR).
+
+    ``fec`` asks for in-band FEC (SILK's LBRR: ``voip``/``audio`` only). The last partial frame is padded by the
+    encoder; the decoded stream starts with the encoder's look-ahead (``encoder_delay_samples``) of near-silence.
     """
+    if application not in APPLICATIONS:
+        raise AudioError(f"Opus application {application!r} is not one of {APPLICATIONS}")
     import av
 
     x = np.asarray(samples)
@@ -206,7 +214,7 @@ def encode_opus(samples: np.ndarray, sample_rate: int = 16000, *, bitrate: int =
     ctx = av.CodecContext.create("libopus", "w")
     ctx.sample_rate, ctx.layout, ctx.format, ctx.bit_rate = sample_rate, "mono", "s16", int(bitrate)
     ctx.time_base = Fraction(1, sample_rate)
-    ctx.options = {"application": "voip", "frame_duration": str(frame_ms), "vbr": "on",
+    ctx.options = {"application": application, "frame_duration": str(frame_ms), "vbr": "on",
                    "fec": "1" if fec else "0", "packet_loss": str(packet_loss_percent if fec else 0)}
     ctx.open()
     step = sample_rate * frame_ms // 1000
@@ -222,6 +230,7 @@ def encode_opus(samples: np.ndarray, sample_rate: int = 16000, *, bitrate: int =
     return packets
 
 
-def encoder_delay_samples(sample_rate: int = 16000) -> int:
-    """libopus' look-ahead (voip, as :func:`encode_opus`): decoded sample ``t + delay`` is input sample ``t``."""
-    return int(round(0.0065 * sample_rate))
+def encoder_delay_samples(sample_rate: int = 16000, application: str = "voip") -> int:
+    """libopus' look-ahead: decoded sample ``t + delay`` is input sample ``t`` (Fs/400, + Fs/250 of delay
+    compensation except for ``lowdelay``): 6.5 ms, or 2.5 ms for ``lowdelay``."""
+    return sample_rate // 400 + (0 if application == "lowdelay" else sample_rate // 250)
