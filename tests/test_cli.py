@@ -49,12 +49,27 @@ def test_eval_prints_hmm_and_baselines(workspace, capsys):
     report = root / "eval.json"
     assert main(["eval", "--model", str(model), "--corpus", str(test), "--json", str(report)]) == 0
     out = capsys.readouterr().out
-    for name in ("hmm", "neutral", "ridge", "gmm"):
+    for name in ("hmm", "neutral", "ridge", "gmm", "loudness", "context-ridge", "context-gmm", "r 51/52"):
         assert name in out
     results = json.loads(report.read_text())
-    assert set(results["baselines"]) == {"neutral", "ridge", "gmm"}
+    assert set(results["baselines"]) == {"neutral", "ridge", "gmm", "loudness", "context-ridge", "context-gmm"}
     assert results["hmm"]["overall"]["r"] > 0.7
+    assert results["hmm"]["overall"]["r"] > results["baselines"]["loudness"]["overall"]["r"]
     assert results["hmm"]["overall"]["nmse"] < results["baselines"]["neutral"]["overall"]["nmse"]
+
+
+def test_train_defaults_to_the_context_frontend_and_keeps_the_paper_model(workspace, tmp_path):
+    root, train, test, model = workspace
+    manifest = json.loads((model / "manifest.json").read_text())
+    assert manifest["frontend"]["offsets"] == [-10, -6, -2, 2, 6] and manifest["n_audio"] == 16
+    assert manifest["feature_config"]["n_cepstra"] == 12 and manifest["decoder"] == {"method": "posterior", "lag_frames": 2}
+    paper = tmp_path / "paper"
+    assert main(["train", "--corpus", str(train), "--states", "4", "--iter", "5", "--preset", "paper",
+                 "--context", "none", "--method", "viterbi", "-o", str(paper)]) == 0
+    manifest = json.loads((paper / "manifest.json").read_text())
+    assert "frontend" not in manifest and manifest["n_audio"] == 4
+    wav = sorted(test.glob("*.wav"))[0]
+    assert main(["synth", "--model", str(paper), str(wav), "-o", str(tmp_path / "p.csv")]) == 0
 
 
 def test_export_and_inspect(workspace, capsys):

@@ -11,7 +11,9 @@ holding exactly three members:
     ``evaluation``, ``hmm`` (a summary), ``feature_graph`` (input/output names) and ``members``
     (``{name: {"sha256": ..., "size": ...}}`` for the two other members).
 ``hmm.npz``
-    The joint HMM's arrays (``JointHMM.to_arrays()``), read with ``allow_pickle=False``.
+    The joint HMM's arrays (``JointHMM.to_arrays()``), read with ``allow_pickle=False``; a model with an
+    audio front-end (:mod:`mouthpiece.features.frontend`) also keeps its arrays there as ``frontend.NAME``
+    and describes it in the manifest's ``frontend``; its ``n_audio`` is then the front-end's output width.
 ``features.onnx``
     The feature graph (:func:`mouthpiece.features.onnx_graph.build_feature_graph`).
 
@@ -56,6 +58,8 @@ MAX_RATIO = 100.0
 RATIO_MIN_SIZE = 1024 * 1024
 MAX_ONNX_IR_VERSION = 13
 STOCHASTIC_TOL = 1e-6
+MAX_FRONTEND_LOOKAHEAD = 100
+"""Largest front-end context, in feature frames either side (1 s at 100 frames/s): bounds per-stream memory."""
 PARITY_TOL = 1e-3
 
 ID_RE = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}")
@@ -76,6 +80,7 @@ _REQUIRED_KEYS: dict[str, type | tuple[type, ...]] = {
     "members": dict,
 }
 _HMM_ARRAYS = ("startprob", "transmat", "weights", "means", "covars")
+FRONTEND_KINDS = ("running-norm+context+projection",)
 DECODER_METHODS = ("viterbi", "posterior")
 
 
@@ -96,6 +101,7 @@ class Bundle:
     name: str
     sha256: str
     """sha256 of the bundle file (for a directory: of the canonical zip it exports to)."""
+    frontend: Any = None  # mouthpiece.features.frontend.FrontEnd, or None (the paper: raw features)
 
     @property
     def n_audio(self) -> int:
@@ -139,6 +145,16 @@ def _hmm_arrays(hmm) -> dict[str, np.ndarray]:
     if hasattr(hmm, "to_arrays"):
         return hmm.to_arrays()
     raise InputError(f"hmm must be a JointHMM or a dict of arrays, got {type(hmm).__name__}")
+
+
+FRONTEND_PREFIX = "frontend."
+
+
+def _split_frontend(arrays: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(HMM arrays, front-end arrays without their prefix) of one hmm.npz."""
+    hmm = {k: v for k, v in arrays.items() if not k.startswith(FRONTEND_PREFIX)}
+    frontend = {k[len(FRONTEND_PREFIX):]: v for k, v in arrays.items() if k.startswith(FRONTEND_PREFIX)}
+    return hmm, frontend
 
 
 def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
@@ -187,6 +203,7 @@ def build_members(
     evaluation: Mapping[str, Any] | None = None,
     onnx_bytes: bytes | None = None,
     created: datetime | None = None,
+    frontend=None,
 ) -> dict[str, bytes]:
     """The three members' bytes (the manifest last, with the others' checksums)."""
     from .features.onnx_graph import FEATURES_OUTPUT, PCM_INPUT, build_feature_graph, graph_metadata
@@ -203,7 +220,14 @@ def build_members(
     decoder = {"method": "viterbi", "lag_frames": 10, **(decoder or {})}
     smoothing = {"sigma_frames": 2.0, **(smoothing or {})}
     arrays = _hmm_arrays(hmm)
-    hmm_bytes = _npz_bytes(arrays)
+    stored = dict(arrays)
+    if frontend is not None:
+        if int(n_audio) != frontend.n_outputs:
+            raise InputError(f"n_audio {n_audio} must be the front-end's output width {frontend.n_outputs}")
+        if frontend.n_inputs != feature_config.n_features:
+            raise InputError(f"the front-end takes {frontend.n_inputs} features, feature_config yields {feature_config.n_features}")
+        stored.update({FRONTEND_PREFIX + k: v for k, v in frontend.to_arrays().items()})
+    hmm_bytes = _npz_bytes(stored)
     if onnx_bytes is None:
         onnx_bytes = build_feature_graph(feature_config).SerializeToString()
     means = np.asarray(arrays["means"])
@@ -239,6 +263,8 @@ def build_members(
             ONNX_MEMBER: {"sha256": _sha256(onnx_bytes), "size": len(onnx_bytes)},
         },
     }
+    if frontend is not None:
+        manifest["frontend"] = frontend.describe()
     manifest_bytes = (json.dumps(_json_safe(manifest, "manifest"), indent=2, sort_keys=True) + "\n").encode()
     return {MANIFEST: manifest_bytes, HMM_MEMBER: hmm_bytes, ONNX_MEMBER: onnx_bytes}
 
@@ -433,7 +459,10 @@ def _check_semantics(manifest: Mapping[str, Any]) -> tuple[FeatureConfig, tuple[
     units = [FAP_TABLE[f].unit for f in fap_ids]
     if manifest["fap_units"] != units:
         raise BundleError(f"manifest.json: fap_units {manifest['fap_units']} do not match the FAP table's {units}")
-    if manifest["n_audio"] != config.n_features:
+    if "frontend" in manifest:
+        if not isinstance(manifest["frontend"], dict) or manifest["frontend"].get("kind") not in FRONTEND_KINDS:
+            raise BundleError(f"manifest.json: frontend must be an object with kind in {FRONTEND_KINDS}")
+    elif manifest["n_audio"] != config.n_features:
         raise BundleError(
             f"manifest.json: n_audio is {manifest['n_audio']}, but feature_config yields {config.n_features} features"
         )
@@ -602,8 +631,8 @@ def load_bundle(
     manifest = _manifest(members[MANIFEST])
     _check_checksums(manifest, members)
     config, fap_ids = _check_semantics(manifest)
-    arrays = _load_hmm_arrays(members[HMM_MEMBER])
-    check_hmm_arrays(arrays, config.n_features + len(fap_ids))
+    arrays, frontend = _load_frontend(_load_hmm_arrays(members[HMM_MEMBER]), manifest, config)
+    check_hmm_arrays(arrays, int(manifest["n_audio"]) + len(fap_ids))
     onnx_bytes = members[ONNX_MEMBER]
     if check_graph:
         check_feature_graph(onnx_bytes, config)
@@ -628,7 +657,33 @@ def load_bundle(
         id=manifest["id"],
         name=manifest["name"],
         sha256=_sha256(data),
+        frontend=frontend,
     )
+
+
+def _load_frontend(arrays: Mapping[str, np.ndarray], manifest: Mapping[str, Any], config: FeatureConfig):
+    """(HMM arrays, FrontEnd or None): the front-end's arrays must be there exactly when the manifest
+    declares one, take ``config``'s features and yield ``n_audio``."""
+    from .features.frontend import FrontEnd
+
+    hmm_arrays, fe_arrays = _split_frontend(arrays)
+    declared = "frontend" in manifest
+    if not declared:
+        if fe_arrays:
+            raise BundleError("hmm.npz holds front-end arrays but manifest.json declares no frontend")
+        return hmm_arrays, None
+    try:
+        frontend = FrontEnd.from_arrays(fe_arrays)
+    except (ModelError, InputError, TypeError, ValueError) as exc:
+        raise BundleError(f"hmm.npz: front-end: {exc}") from None
+    if frontend.n_inputs != config.n_features:
+        raise BundleError(f"hmm.npz: the front-end takes {frontend.n_inputs} features, feature_config yields {config.n_features}")
+    if frontend.n_outputs != manifest["n_audio"]:
+        raise BundleError(f"manifest.json: n_audio is {manifest['n_audio']}, the front-end yields {frontend.n_outputs}")
+    if frontend.lookahead_frames > MAX_FRONTEND_LOOKAHEAD or frontend.history_frames > MAX_FRONTEND_LOOKAHEAD:
+        raise BundleError(f"hmm.npz: the front-end's context {frontend.offsets[0]}..{frontend.offsets[-1]} frames "
+                          f"exceeds +-{MAX_FRONTEND_LOOKAHEAD}")
+    return hmm_arrays, frontend
 
 
 def inspect_bundle(source: str | Path | bytes) -> dict[str, Any]:
@@ -651,6 +706,7 @@ def inspect_bundle(source: str | Path | bytes) -> dict[str, Any]:
             "config": config.to_dict(),
         },
         "faps": [{"id": f, "name": FAP_TABLE[f].name, "unit": FAP_TABLE[f].unit} for f in bundle.fap_ids],
+        "frontend": m.get("frontend"),
         "hmm": m.get("hmm", {}),
         "decoder": dict(m["decoder"]),
         "smoothing": dict(m["smoothing"]),

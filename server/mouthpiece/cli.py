@@ -47,11 +47,22 @@ def load_model(path: str | Path):
 
 # -- handlers ---------------------------------------------------------------------------------------
 
+def _context(text: str):
+    """``PAST,FUTURE,STRIDE`` in feature frames, or ``none`` (the paper: the HMM reads the raw features)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        past, future, stride = (int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"context must be PAST,FUTURE,STRIDE (frames) or none, got {text!r}") from None
+    return past, future, stride
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from .features import FeatureConfig
-    from .training import TrainOptions, fit_hmm, load_corpus_observations, training_summary
+    from .training import FrontEndOptions, TrainOptions, fit_model, load_corpus_observations, training_summary
 
     config = FeatureConfig.preset(args.preset)
     observations = load_corpus_observations(args.corpus, config, args.faps)
@@ -64,25 +75,32 @@ def cmd_train(args: argparse.Namespace) -> int:
         tol=args.tol,
         random_state=args.seed,
     )
+    frontend = None
+    if args.context is not None:
+        past, future, stride = args.context
+        frontend = FrontEndOptions(past=past, future=future, stride=stride, n_outputs=args.dims)
     bar = tqdm(total=options.n_iter, desc="Baum-Welch", unit="it", file=sys.stderr, disable=None)  # off without a TTY
 
     def progress(iteration: int, log_likelihood: float) -> None:
         bar.update(1)
         bar.set_postfix(log_likelihood=f"{log_likelihood:.6g}")
 
-    hmm = fit_hmm(observations, options, progress=progress)
+    model = fit_model(observations, options, frontend, progress=progress)
     bar.close()
-    summary = training_summary(observations, config, corpus=str(Path(args.corpus).resolve()))
+    hmm = model.hmm
+    summary = training_summary(observations, config, corpus=str(args.corpus))
     save_model_dir(
         Path(args.output),
         hmm=hmm,
         feature_config=config,
         fap_ids=list(args.faps),
-        n_audio=config.n_features,
+        n_audio=model.n_audio,
+        frontend=model.frontend,
         name=args.name or Path(args.output).name,
         decoder={"method": args.method, "lag_frames": args.lag},
         smoothing={"sigma_frames": args.sigma},
-        training={**summary, "options": options.__dict__, "converged": bool(hmm.monitor_.converged)},
+        training={**summary, "options": options.__dict__, "frontend": None if frontend is None else frontend.__dict__,
+                  "converged": bool(hmm.monitor_.converged)},
     )
     print(f"model written to {args.output} (log-likelihood {hmm.monitor_.history[-1]:.6g} after {len(hmm.monitor_.history)} iterations)")
     return 0
@@ -106,9 +124,10 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     bundle = load_model(args.model)
     samples, sr = load_audio(args.input)
-    avmap = bundle.hmm.split(bundle.feature_config.n_features)
+    avmap = bundle.hmm.split(bundle.n_audio)
     track = synthesize(
-        avmap, bundle.feature_config, bundle.fap_ids, samples, sr, _synthesis_options(bundle, args), output_rate=args.rate
+        avmap, bundle.feature_config, bundle.fap_ids, samples, sr, _synthesis_options(bundle, args), output_rate=args.rate,
+        frontend=bundle.frontend,
     )
     out = Path(args.output)
     if out.suffix == ".fap":
@@ -119,6 +138,13 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def lip_r(overall: dict) -> float:
+    """Mean r over FAPs 51 and 52 (the lips' opening) of a metrics dict, NaN when it has neither."""
+    per = overall.get("per_fap", {})
+    values = [per[k]["r"] for k in ("51", "52") if k in per]
+    return sum(values) / len(values) if values else float("nan")
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from .eval import evaluate_baselines, evaluate_hmm
     from .training import load_corpus_observations
@@ -126,9 +152,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     bundle = load_model(args.model)
     config = bundle.feature_config
     test = load_corpus_observations(args.corpus, config, bundle.fap_ids)
-    avmap = bundle.hmm.split(config.n_features)
+    avmap = bundle.hmm.split(bundle.n_audio)
     options = _synthesis_options(bundle, args)
-    results = {"model": bundle.id, "options": options.__dict__, "hmm": evaluate_hmm(avmap, test, options)}
+    results = {"model": bundle.id, "options": options.__dict__,
+               "hmm": evaluate_hmm(avmap, test, options, frontend=bundle.frontend)}
     train_corpus = args.train_corpus or bundle.manifest.get("training", {}).get("corpus")
     if train_corpus and Path(train_corpus).is_dir():
         train = load_corpus_observations(train_corpus, config, bundle.fap_ids)
@@ -145,10 +172,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def _print_eval(results: dict) -> None:
     rows = [("hmm", results["hmm"])] + list(results["baselines"].items())
-    print(f"{'system':<10} {'paper MSE':>10} {'NMSE':>8} {'r':>7}")
+    print(f"{'system':<14} {'paper MSE':>10} {'NMSE':>8} {'r':>7} {'r 51/52':>8}")
     for name, res in rows:
         o = res["overall"]
-        print(f"{name:<10} {o['paper_mse']:>10.3f} {o['nmse']:>8.3f} {o['r']:>7.3f}")
+        print(f"{name:<14} {o['paper_mse']:>10.3f} {o['nmse']:>8.3f} {o['r']:>7.3f} {lip_r(o):>8.3f}")
     print("per utterance (hmm):")
     for name, u in results["hmm"]["utterances"].items():
         print(f"  {name:<30} paper MSE {u['paper_mse']:8.3f}  NMSE {u['nmse']:6.3f}  r {u['r']:6.3f}")
@@ -201,17 +228,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a joint audio-visual HMM on a corpus")
     p.add_argument("--corpus", required=True, help="folder of NAME.wav + NAME.fap.csv (+ NAME.json)")
-    p.add_argument("--states", type=int, default=16, help="number of HMM states (paper: 16)")
-    p.add_argument("--preset", default="paper", help="audio feature preset: paper (4 dims) or rich (26 dims)")
+    p.add_argument("--states", type=int, default=8, help="number of HMM states (paper: 16)")
+    p.add_argument("--preset", default="cepstra",
+                   help="audio feature preset: cepstra (log-energy + 12 cepstra, 13 dims), paper (4 dims) or rich (26 dims)")
+    p.add_argument("--context", type=_context, default=(12, 6, 4), metavar="PAST,FUTURE,STRIDE",
+                   help="front-end context window in feature frames (default 12,6,4: -100..+60 ms every 40 ms); "
+                        "'none' feeds the raw features to the HMM as the paper does")
+    p.add_argument("--dims", type=int, default=16, help="HMM audio dimensions the front-end projects to")
     p.add_argument("--faps", type=_fap_list, default=[51, 52, 59, 60], help="FAP ids, e.g. 51,52,59,60")
     p.add_argument("--covariance", choices=["full", "diag"], default="full")
     p.add_argument("--mix", type=int, default=1, help="Gaussians per state (paper: 1)")
     p.add_argument("--iter", type=int, default=100, help="maximum Baum-Welch iterations")
     p.add_argument("--tol", type=float, default=1e-4, help="stop when the log-likelihood per frame gains less")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--method", choices=["viterbi", "posterior"], default="viterbi", help="default decoder")
-    p.add_argument("--lag", type=int, default=10, help="default streaming look-ahead in frames")
-    p.add_argument("--sigma", type=float, default=2.0, help="default smoothing sigma in frames")
+    p.add_argument("--method", choices=["viterbi", "posterior"], default="posterior", help="default decoder (paper: viterbi)")
+    p.add_argument("--lag", type=int, default=2, help="default streaming decoder look-ahead in frames")
+    p.add_argument("--sigma", type=float, default=1.6, help="default smoothing sigma in frames")
     p.add_argument("--name", help="model name (default: the output folder's name)")
     p.add_argument("-o", "--output", required=True, help="model directory to write")
     p.set_defaults(func=cmd_train)

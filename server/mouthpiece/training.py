@@ -13,7 +13,8 @@ from .corpus import Observations, list_corpus, load_observations, stack
 from .errors import InputError
 from .faps import PAPER_FAPS
 from .features import FeatureConfig
-from .hmm import JointHMM
+from .features.frontend import FrontEnd, context_offsets, fit_frontend
+from .hmm import AudioVisualMap, JointHMM
 
 
 @dataclass(frozen=True)
@@ -25,6 +26,67 @@ class TrainOptions:
     tol: float = 1e-4
     """Stop when the log-likelihood per training frame gains less than this in an iteration."""
     random_state: int = 0
+    covar_floor: float = 1e-3
+    """Relative covariance floor (:class:`~mouthpiece.hmm.JointHMM`); it binds only on near-singular data."""
+
+
+@dataclass(frozen=True)
+class FrontEndOptions:
+    """The audio front-end between features and HMM (:mod:`mouthpiece.features.frontend`).
+
+    The context window spans ``past`` frames back and ``future`` frames ahead of the visual frame, every
+    ``stride`` frames (at 100 frames/s the defaults are -100..+60 ms: the lips move before the sound, so
+    the window reaches ahead; ``future`` frames are latency).  ``n_outputs`` HMM audio dimensions: the
+    ridge projection of the lips (one per FAP) plus principal components.
+    """
+
+    past: int = 12
+    future: int = 6
+    stride: int = 4
+    n_outputs: int = 16
+    projection: str = "ridge+pca"
+    prior_frames: float = 100.0
+    memory_frames: float = 300.0
+
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        return context_offsets(self.past, self.future, self.stride)
+
+    def fit(self, observations: Sequence[Observations]) -> FrontEnd:
+        return fit_frontend([o.audio for o in observations], [o.visual for o in observations], self.offsets,
+                            self.n_outputs, self.projection, self.prior_frames, self.memory_frames)
+
+
+@dataclass
+class LipModel:
+    """A trained model: the optional front-end and the joint HMM over [front-end output | FAPs]."""
+
+    hmm: JointHMM
+    frontend: FrontEnd | None
+    n_audio: int
+
+    def split(self) -> AudioVisualMap:
+        return self.hmm.split(self.n_audio)
+
+
+def apply_frontend(observations: Sequence[Observations], frontend: FrontEnd | None) -> list[Observations]:
+    """Observations whose audio is the front-end's output (unchanged without a front-end)."""
+    if frontend is None:
+        return list(observations)
+    return [Observations(o.name, frontend.transform(o.audio), o.visual, o.fap_ids, o.meta) for o in observations]
+
+
+def fit_model(
+    observations: Sequence[Observations],
+    options: TrainOptions,
+    frontend: FrontEndOptions | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> LipModel:
+    """Fit the front-end (if any) on the training utterances, then Baum-Welch on its joint observations."""
+    fitted = None if frontend is None else frontend.fit(observations)
+    joint = apply_frontend(observations, fitted)
+    hmm = fit_hmm(joint, options, progress=progress)
+    return LipModel(hmm, fitted, joint[0].audio.shape[1])
 
 
 def load_corpus_observations(
@@ -50,6 +112,7 @@ def fit_hmm(
         n_iter=options.n_iter,
         tol=options.tol * len(X),  # JointHMM's tol is on the total log-likelihood
         random_state=options.random_state,
+        covar_floor=options.covar_floor,
         progress=progress,
     )
     return model.fit(X, lengths)

@@ -10,6 +10,7 @@ from ..corpus import Observations
 from ..hmm import AudioVisualMap
 from ..synth import SynthesisOptions, smooth, synthesize_visual
 from .baselines import BASELINES
+from .strong_baselines import STRONG_BASELINES
 from .metrics import pooled, score
 
 
@@ -23,24 +24,30 @@ def evaluate_predictions(
     }
 
 
-def evaluate_hmm(avmap: AudioVisualMap, observations: Sequence[Observations], options: SynthesisOptions) -> dict:
-    predictions = [synthesize_visual(avmap, o.audio, options) for o in observations]
+def evaluate_hmm(avmap: AudioVisualMap, observations: Sequence[Observations], options: SynthesisOptions,
+                 frontend=None) -> dict:
+    predictions = [synthesize_visual(avmap, o.audio, options, frontend=frontend) for o in observations]
     return evaluate_predictions(observations, predictions, observations[0].fap_ids)
 
 
 def evaluate_baselines(
     train: Sequence[Observations],
     test: Sequence[Observations],
-    names: Sequence[str] = tuple(BASELINES),
+    names: Sequence[str] = (*BASELINES, *STRONG_BASELINES),
     sigma_frames: float = 0.0,
 ) -> dict:
-    """Fit each frame-wise baseline on ``train`` and score it on ``test`` (smoothed like the HMM
-    output when ``sigma_frames`` > 0, so that only the mappings differ)."""
+    """Fit each baseline on ``train`` and score it on ``test``: the frame-wise ones (smoothed like the HMM
+    output when ``sigma_frames`` > 0, so that only the mappings differ) and the strong utterance-level ones
+    (loudness envelope, context ridge, context GMM) as they are."""
     audio = np.vstack([o.audio for o in train])
     visual = np.vstack([o.visual for o in train])
     results = {}
     for name in names:
-        model = BASELINES[name]().fit(audio, visual)
-        predictions = [smooth(model.predict(o.audio), sigma_frames) for o in test]
+        if name in STRONG_BASELINES:
+            model = STRONG_BASELINES[name]().fit([o.audio for o in train], [o.visual for o in train])
+            predictions = [model.predict(o.audio) for o in test]
+        else:
+            model = BASELINES[name]().fit(audio, visual)
+            predictions = [smooth(model.predict(o.audio), sigma_frames) for o in test]
         results[name] = evaluate_predictions(test, predictions, test[0].fap_ids)
     return results

@@ -93,8 +93,13 @@ class FeatureConfig:
         return cls(n_cepstra=12, energy="log_energy", deltas=1)
 
     @classmethod
+    def cepstra(cls) -> FeatureConfig:
+        """Log-energy and 12 cepstra, no deltas: 13 dims, the input of the context front-end."""
+        return cls(n_cepstra=12, energy="log_energy", deltas=0)
+
+    @classmethod
     def preset(cls, name: str) -> FeatureConfig:
-        presets = {"paper": cls.paper, "rich": cls.rich}
+        presets = {"paper": cls.paper, "rich": cls.rich, "cepstra": cls.cepstra}
         if name not in presets:
             raise InputError(f"unknown feature preset {name!r}; choose one of {sorted(presets)}")
         return presets[name]()

@@ -69,6 +69,8 @@ class StreamBatch:
         config = model.feature_config
         if config.deltas:
             raise InputError(f"StreamBatch supports static features only (deltas=0), got deltas={config.deltas}")
+        if model.frontend is not None:
+            raise InputError("StreamBatch does not run audio front-ends; the model streams per session")
         self.method = method or model.defaults.method
         if self.method not in ("viterbi", "posterior"):
             raise InputError(f"decoder method must be 'viterbi' or 'posterior', got {self.method!r}")

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..features import FeatureConfig
+from ..features.frontend import FrontEnd
 from ..hmm import AudioVisualMap, kernels
 from .offline import SynthesisOptions
 
@@ -27,6 +28,8 @@ class SynthesisModel:
     defaults: SynthesisOptions
     lag_frames: int
     onnx_bytes: bytes | None = field(default=None, repr=False)
+    frontend: FrontEnd | None = None
+    """The audio front-end between the features and the HMM (None: the HMM reads the features)."""
 
     @classmethod
     def from_bundle(cls, bundle) -> SynthesisModel:
@@ -39,12 +42,13 @@ class SynthesisModel:
             name=bundle.name,
             feature_config=bundle.feature_config,
             fap_ids=tuple(bundle.fap_ids),
-            avmap=bundle.hmm.split(bundle.feature_config.n_features),
+            avmap=bundle.hmm.split(bundle.n_audio),
             defaults=SynthesisOptions(
                 method=decoder.get("method", "viterbi"), sigma_frames=float(smoothing.get("sigma_frames", 2.0))
             ),
             lag_frames=int(decoder.get("lag_frames", 3)),
             onnx_bytes=bundle.onnx_bytes,
+            frontend=bundle.frontend,
         )
 
     @cached_property
@@ -59,10 +63,16 @@ class SynthesisModel:
     def n_faps(self) -> int:
         return len(self.fap_ids)
 
+    @property
+    def frontend_lookahead_frames(self) -> int:
+        return 0 if self.frontend is None else self.frontend.lookahead_frames
+
     def latency_samples(self, lag_frames: int, smoothing_radius: int) -> int:
-        """Algorithmic latency at the model rate: feature look-ahead + decoder lag + smoothing radius."""
+        """Algorithmic latency at the model rate: feature look-ahead + front-end context + decoder lag +
+        smoothing radius."""
         config = self.feature_config
-        return config.lookahead_samples + (int(lag_frames) + int(smoothing_radius)) * config.hop_length
+        frames = self.frontend_lookahead_frames + int(lag_frames) + int(smoothing_radius)
+        return config.lookahead_samples + frames * config.hop_length
 
     # -- the per-frame hot path (precisions prepared once) -----------------------------------
     @cached_property

@@ -13,6 +13,7 @@ import numpy as np
 from ..errors import InputError
 from ..faps import resample_track
 from ..features import FeatureConfig, mfcc
+from ..features.frontend import FrontEnd
 from ..hmm import AudioVisualMap
 from .smoothing import apply_kernel, decimation_factor, output_kernel
 
@@ -38,13 +39,20 @@ class SynthesisOptions:
             raise InputError(f"sigma_frames must be >= 0, got {self.sigma_frames}")
 
 
-def synthesize_visual(avmap: AudioVisualMap, audio: np.ndarray, options: SynthesisOptions, step: int = 1) -> np.ndarray:
-    """Visual features for audio features ``(T, n_audio)`` of one utterance.
+def synthesize_visual(
+    avmap: AudioVisualMap, audio: np.ndarray, options: SynthesisOptions, step: int = 1, frontend: FrontEnd | None = None
+) -> np.ndarray:
+    """Visual features for audio features ``(T, n_features)`` of one utterance (through ``frontend``
+    when the model has one, else straight into the HMM).
 
     Returns ``(ceil(T / step), n_visual)``: every ``step``-th frame of the smoothed track (the
     smoothing Gaussian widened to at least ``step / 2`` frames so that decimation does not alias).
     """
     audio = np.asarray(audio, dtype=float)
+    if frontend is not None:
+        if len(audio) == 0:
+            raise InputError("no audio frames to synthesise from")
+        audio = frontend.transform(audio)
     if audio.ndim != 2 or audio.shape[1] != avmap.n_audio:
         raise InputError(f"audio features must be (T, {avmap.n_audio}), got shape {audio.shape}")
     if len(audio) == 0:
@@ -75,6 +83,7 @@ def synthesize(
     options: SynthesisOptions = SynthesisOptions(),
     output_rate: float | None = None,
     features: np.ndarray | None = None,
+    frontend: FrontEnd | None = None,
 ) -> FapTrack:
     """FAPs for a whole recording.
 
@@ -87,13 +96,13 @@ def synthesize(
         features = mfcc(samples, sr, feature_config)
     rate = feature_config.frame_rate
     if output_rate is None or output_rate == rate:
-        return FapTrack(synthesize_visual(avmap, features, options), list(fap_ids), rate)
+        return FapTrack(synthesize_visual(avmap, features, options, frontend=frontend), list(fap_ids), rate)
     if output_rate <= 0:
         raise InputError(f"output rate must be positive, got {output_rate}")
     try:
         step = decimation_factor(rate, output_rate)
     except InputError:
-        visual = resample_track(synthesize_visual(avmap, features, options), rate, output_rate)
+        visual = resample_track(synthesize_visual(avmap, features, options, frontend=frontend), rate, output_rate)
     else:
-        visual = synthesize_visual(avmap, features, options, step)
+        visual = synthesize_visual(avmap, features, options, step, frontend=frontend)
     return FapTrack(visual, list(fap_ids), float(output_rate))

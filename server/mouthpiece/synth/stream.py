@@ -2,12 +2,12 @@
 
 One object per stream holds all carried state::
 
-    samples ─▶ [resample to the model rate] ─▶ StreamingFeatures ─▶ audio log-densities
+    samples ─▶ [resample to the model rate] ─▶ StreamingFeatures ─▶ [StreamingFrontEnd] ─▶ audio log-densities
       ─▶ fixed-lag Viterbi (or fixed-lag forward-backward) ─▶ E[v | a, state]
       ─▶ bounded Gaussian smoothing (+ decimation to the output rate) ─▶ FapBlock
 
-Algorithmic latency = feature look-ahead + decoder lag + smoothing radius (all in samples at
-the model rate).  With a lag at least the utterance length the output equals
+Algorithmic latency = feature look-ahead + front-end context + decoder lag + smoothing radius (all in
+samples at the model rate).  With a lag at least the utterance length the output equals
 :func:`mouthpiece.synth.offline.synthesize` on the same features exactly.
 """
 
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..features.frontend import StreamingFrontEnd
 from ..features.reference import as_mono_float
 from ..hmm.streaming import FixedLagSmoother, FixedLagViterbi
 from .model import SynthesisModel
@@ -92,6 +93,7 @@ class StreamSession:
 
             self._resampler = soxr.ResampleStream(self.input_rate, config.sr, 1, dtype="float32", quality="HQ")
         self._features = StreamingFeatures(config, backend=model.feature_backend(backend))
+        self._frontend = None if model.frontend is None else StreamingFrontEnd(model.frontend)
         if self.method == "viterbi":
             self._decoder = FixedLagViterbi(model.log_startprob, model.log_transmat, self.lag_frames)
         else:
@@ -127,7 +129,10 @@ class StreamSession:
         y = as_mono_float(y)
         if self._resampler is not None:
             y = self._resampler.resample_chunk(y, last=False)
-        return self._advance(self._features.push(y), final=False)
+        frames = self._features.push(y)
+        if self._frontend is not None:
+            frames = self._frontend.push(frames)
+        return self._advance(frames, final=False)
 
     def flush(self) -> FapBlock:
         """End the stream: every remaining frame."""
@@ -138,6 +143,8 @@ class StreamSession:
             tail = self._resampler.resample_chunk(tail, last=True)
         frames = self._features.push(tail) if tail.size else np.empty((0, self.model.feature_config.n_features), np.float32)
         frames = np.vstack([frames, self._features.flush()])
+        if self._frontend is not None:
+            frames = np.vstack([self._frontend.push(frames), self._frontend.flush()])
         block = self._advance(frames, final=True)
         self._closed = True
         return block
