@@ -92,7 +92,9 @@ def test_room_relays_voice_and_face_presence_mute_and_a_slow_receiver_never_stal
         await eventually(lambda: len(fast.audio_from(teacher.id)) == n_chunks, what="all audio at the fast one")
         by_name = stats()
         assert by_name["Slow"]["dropped"] > 0, by_name["Slow"]
-        assert by_name["Fast"]["dropped"] == 0 and by_name["Fast"]["sent"] >= 2 * n_chunks
+        # every audio chunk and the FAP messages of 25 fps frames (4096-sample chunks: >= 6 frames each)
+        assert by_name["Fast"]["dropped"] == 0 and by_name["Fast"]["sent"] >= n_chunks + len(fast.of("participant_faps"))
+        assert len(fast.of("participant_faps")) > n_chunks // 4
         # Mute: nothing relayed while muted, the others told.
         await teacher.send(pb.ClientMessage(mute=pb.Mute(muted=True)))
         await eventually(lambda: any(p.participant.muted for p in fast.presence(UPDATED)), what="mute seen")
@@ -147,7 +149,8 @@ def test_a_listener_gets_exactly_the_speakers_stream(tmp_path, bundle, pcm, engi
     with LiveServer(settings) as srv:
         ready, values = run(main(srv))
     fmt = codec.FapFormat.from_pb(ready.faps)
-    session = StreamSession(load_bundle(bundle), input_rate=16000, output_rate=ready.feature_rate,
+    assert fmt.fap_rate == 25.0  # the rooms' default rate (the model's is 100)
+    session = StreamSession(load_bundle(bundle), input_rate=16000, output_rate=fmt.fap_rate,
                             backend="numpy" if engine == "batch" else "onnx")
     blocks = [session.push(pcm[o:o + 640]) for o in range(0, len(pcm), 640)] + [session.flush()]
     expected = np.vstack([b.values for b in blocks if len(b)])
@@ -354,7 +357,8 @@ def test_two_server_processes_through_redis_speaker_on_a_listener_on_b(tmp_path,
         n = await speaker.stream(pcm, speed=2.0)
         await eventually(lambda: len(listener.audio_from(speaker.id)) == n, what="all audio on B")
         assert b"".join(c.samples for c in listener.audio_from(speaker.id)) == pcm.tobytes()
-        await eventually(lambda: len(listener.fap_values(speaker.id)) > 100, what="FAPs on B")
+        frames = len(pcm) // 640  # 25 fps, the rooms' default
+        await eventually(lambda: len(listener.fap_values(speaker.id)) > 0.8 * frames, what="FAPs on B")
         faps = listener.fap_values(speaker.id)
         assert faps[:, 0].std() > 1.0 and np.ptp(faps[:, 1]) > 5.0  # A's face moves on B
         assert listener.decoders[speaker.id].skipped == 0

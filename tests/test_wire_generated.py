@@ -61,7 +61,9 @@ def test_room_field_tags_are_pinned() -> None:
     part = {f.name: f.number for f in pb.Participant.DESCRIPTOR.fields}
     assert part["algorithmic_latency_samples"] == 16
     assert pb.Participant.DESCRIPTOR.fields_by_name["algorithmic_latency_samples"].type == 13  # uint32
-    assert max(n for k, n in part.items() if k != "algorithmic_latency_samples") == 9
+    assert part["fap_batch_ms"] == 17  # the batching a participant receives (rooms), low-rate
+    assert pb.Participant.DESCRIPTOR.fields_by_name["fap_batch_ms"].type == 1  # double, as Hello's
+    assert max(n for k, n in part.items() if k not in ("algorithmic_latency_samples", "fap_batch_ms")) == 9
     vectors = REPO / "proto" / "vectors"
     old = pb.ServerMessage.FromString((vectors / "server_participant_audio.bin").read_bytes())
     assert old.participant_audio.first_sample == 0 and old.participant_audio.audio.sequence == 42

@@ -192,6 +192,7 @@ def build() -> tuple[list[tuple[str, bytes, dict]], list[tuple[str, bytes, dict]
     opus_teacher = pb.Participant()
     opus_teacher.CopyFrom(lat_teacher)
     opus_teacher.audio_encoding = pb.SAMPLE_ENCODING_OPUS
+    opus_teacher.fap_batch_ms = 200.0  # Participant.fap_batch_ms (tag 17): the batching they receive
     add("server_room_state_opus", pb.ServerMessage(room_state=pb.RoomState(
         room="physics-101", participant_id=8, participants=[opus_teacher, lat_student])))
 

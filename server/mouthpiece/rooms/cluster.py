@@ -8,7 +8,9 @@ with exponential backoff and, once back, re-registers the local participants, re
 (telling local members who joined or left meanwhile) and forces keyframes so receivers decode at once.
 
 Channel frames: ``kind (1 byte) + node id (8 bytes) + ServerMessage bytes``; kind ``M`` = media (relayed to the
-local members as is), ``P`` = presence (applied to the remote table, then relayed). Presence store value:
+local members as is), ``P`` = presence (applied to the remote table, then relayed), ``F`` = a speaker's FAP
+frames coded for one batching: ``frames per message (2 bytes) + speaker id (4 bytes)`` precede the message, and
+only the local members receiving that batching get it. Presence store value:
 ``node id (8 bytes) + Participant bytes``. An instance's participants are dropped by the others when its
 heartbeat key expires (crash without goodbye).
 """
@@ -31,6 +33,7 @@ log = logging.getLogger("mouthpiece.rooms.cluster")
 
 KIND_MEDIA = b"M"
 KIND_PRESENCE = b"P"
+KIND_FAPS = b"F"
 NODE_BYTES = 8
 LOCAL_ID_BASE = 0x8000_0000
 """Participant ids allocated while the backend is down: random in [2^31, 2^32), ids from INCR stay below."""
@@ -259,6 +262,14 @@ class Cluster:
             self._enqueue(("publish", member.room, KIND_MEDIA, data))
         return n
 
+    def relay_faps(self, member: Member, frames: int, fap_rate: float, data: bytes) -> int:
+        """A speaker's ParticipantFaps coded ``frames`` per message: to everyone who receives that batching."""
+        n = self.hub.relay_faps(member.room, member.id, frames, fap_rate, data)
+        if self.clustered:
+            head = frames.to_bytes(2, "big") + member.id.to_bytes(4, "big")
+            self._enqueue(("publish", member.room, KIND_FAPS, head + data))
+        return n
+
     def _local_id(self, room: str) -> int:
         taken = {m for r in [self.hub.rooms.get(room)] if r for m in (*r.local, *r.remote)}
         while True:
@@ -354,6 +365,9 @@ class Cluster:
         self.received += 1
         if kind == KIND_MEDIA:
             self.hub.relay(room, data)
+        elif kind == KIND_FAPS and len(data) > 6:
+            frames, speaker = int.from_bytes(data[:2], "big"), int.from_bytes(data[2:6], "big")
+            self.hub.relay_faps(room, speaker, frames, self.hub.remote_fap_rate(room, speaker), data[6:])
         elif kind == KIND_PRESENCE:
             try:
                 msg = codec.decode_server_message(data)

@@ -67,12 +67,18 @@ class ParticipantInfo:
     speaking: bool = False
     node: str = ""
     latency_samples: int = 0  # their StreamSession's algorithmic latency at the model rate (0 = unknown)
+    audio_encoding: int = pb.SAMPLE_ENCODING_PCM16LE  # their relayed AudioChunks: PCM16LE or Opus packets
+    fap_batch_ms: float = 0.0  # the batching they receive relayed FAP frames with (0 = every frame)
+
+    def batch_frames(self, fap_rate: float) -> int:
+        """FAP frames per message this participant receives of a speaker whose frames come at ``fap_rate``."""
+        return batch_frames(self.fap_batch_ms, fap_rate)
 
     def to_pb(self) -> pb.Participant:
         msg = pb.Participant(id=self.id, display_name=self.display_name, role=self.role, muted=self.muted,
                              speaking=self.speaking, model_id=self.model_id,
-                             audio_sample_rate=self.audio_sample_rate, audio_encoding=pb.SAMPLE_ENCODING_PCM16LE,
-                             algorithmic_latency_samples=self.latency_samples)
+                             audio_sample_rate=self.audio_sample_rate, audio_encoding=self.audio_encoding,
+                             algorithmic_latency_samples=self.latency_samples, fap_batch_ms=self.fap_batch_ms)
         if self.faps is not None:
             msg.faps.CopyFrom(self.faps)
         return msg
@@ -84,7 +90,21 @@ class ParticipantInfo:
         return cls(id=msg.id, display_name=msg.display_name, role=msg.role, model_id=msg.model_id,
                    audio_sample_rate=msg.audio_sample_rate, faps=faps if msg.HasField("faps") else None,
                    muted=msg.muted, speaking=msg.speaking, node=node,
-                   latency_samples=msg.algorithmic_latency_samples)
+                   latency_samples=msg.algorithmic_latency_samples,
+                   audio_encoding=msg.audio_encoding or pb.SAMPLE_ENCODING_PCM16LE, fap_batch_ms=msg.fap_batch_ms)
+
+    @property
+    def fap_rate(self) -> float:
+        """Their FAP frames per second (0 if their FapStream is unknown)."""
+        f = self.faps
+        return f.sample_rate / f.frame_period_samples if f is not None and f.frame_period_samples else 0.0
+
+
+def batch_frames(fap_batch_ms: float, fap_rate: float) -> int:
+    """Frames per message for ``fap_batch_ms`` of frames at ``fap_rate`` fps (nearest whole number, >= 1)."""
+    if fap_rate <= 0:
+        return 1
+    return max(1, int(math.floor(fap_batch_ms / 1000.0 * fap_rate + 0.5)))
 
 
 def presence_bytes(event: int, info: ParticipantInfo) -> bytes:
@@ -269,6 +289,17 @@ class Room:
     name: str
     local: dict[int, Member] = field(default_factory=dict)
     remote: dict[int, ParticipantInfo] = field(default_factory=dict)
+    version: int = 0
+    """Bumped whenever someone joins or leaves (here or elsewhere): speakers then recompute the batchings in use."""
+    _batchings: dict[float, tuple[int, set[int]]] = field(default_factory=dict)
+
+    def batchings(self, fap_rate: float) -> set[int]:
+        """Frames per message that someone in the room (here or on another instance) receives at ``fap_rate``."""
+        cached = self._batchings.get(fap_rate)
+        if cached is None or cached[0] != self.version:
+            cached = (self.version, {p.batch_frames(fap_rate) for p in self.everyone()})
+            self._batchings[fap_rate] = cached
+        return cached[1]
 
     def __len__(self) -> int:
         return len(self.local) + len(self.remote)
@@ -321,6 +352,7 @@ class Hub:
         member = Member(name, info, ReceiverQueue(media_limit=self.media_queue, control_limit=self.control_queue))
         self._tell_locals(room, presence_bytes(pb.Presence.EVENT_JOINED, info))
         room.local[info.id] = member
+        room.version += 1
         self._keyframes_for(room)
         return member
 
@@ -342,6 +374,7 @@ class Hub:
         if room is None or room.local.get(member.id) is not member:
             return False
         del room.local[member.id]
+        room.version += 1
         self._tell_locals(room, presence_bytes(pb.Presence.EVENT_LEFT, member.info))
         if reason == "dead":
             self.removed_dead += 1
@@ -380,11 +413,13 @@ class Hub:
             if known is None:
                 return False
             del room.remote[info.id]
+            room.version += 1
             data = data or presence_bytes(event, info)
         else:
             if known is not None and _same(known, info):
                 return False
             room.remote[info.id] = info
+            room.version += 1
             if known is None:
                 event = pb.Presence.EVENT_JOINED
                 self._keyframes_for(room)
@@ -445,6 +480,25 @@ class Hub:
                 n += 1
         self.relayed += n
         return n
+
+    def relay_faps(self, name: str, speaker: int, frames: int, fap_rate: float, data: bytes) -> int:
+        """A speaker's ParticipantFaps coded for ``frames`` frames per message: to the local members who receive
+        that batching of a stream at ``fap_rate`` (everyone but the speaker); never blocks."""
+        room = self.rooms.get(name)
+        if room is None:
+            return 0
+        n = 0
+        for pid, member in room.local.items():
+            if pid != speaker and member.info.batch_frames(fap_rate) == frames:
+                member.queue.put_media(data)
+                n += 1
+        self.relayed += n
+        return n
+
+    def remote_fap_rate(self, name: str, speaker: int) -> float:
+        room = self.rooms.get(name)
+        info = room.remote.get(speaker) if room is not None else None
+        return info.fap_rate if info is not None else 0.0
 
     def _tell_locals(self, room: Room, data: bytes, *, exclude: int | None = None) -> None:
         dead = []

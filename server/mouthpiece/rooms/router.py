@@ -50,6 +50,7 @@ from mouthpiece.rooms.backend import backend_from_url
 from mouthpiece.rooms.cluster import Cluster
 from mouthpiece.rooms.hub import Hub, Member, ParticipantInfo, RoomFullError, VoiceActivity, pump
 from mouthpiece.synth.engine import BatchStream, open_batched_or_session
+from mouthpiece.wire.batching import FrameBatcher
 from mouthpiece.wire.hello import open_stream
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
@@ -72,6 +73,10 @@ class RoomOptions(BaseSettings):
                                                       "removed as not reading")
     stall_timeout_s: float = Field(20.0, gt=0, description="a send blocked this long marks the receiver dead")
     own_faps: bool = Field(True, description="send each participant the FapFrames of their own face")
+    fap_rate: float = Field(25.0, ge=0, le=200, description="FAP frames per second of a speaker whose Hello asks "
+                                                          "for 0 (0 here = the model's feature rate)")
+    fap_batch_ms: float = Field(0.0, ge=0, le=1000, description="FAP frames held per message for a participant "
+                                                               "whose Hello does not set fap_batch_ms (ms)")
     redis_prefix: str = Field("mouthpiece:", description="prefix of every Redis key and channel")
     heartbeat_s: float = Field(2.0, gt=0, description="instance heartbeat and presence re-sync period")
     node_ttl_s: float = Field(8.0, gt=0, description="an instance silent this long is considered dead")
@@ -101,6 +106,14 @@ class _Disconnected(Exception):
     pass
 
 
+@dataclass
+class _FapOut:
+    """A speaker's frames for one batching: held until a message's worth, then coded by its own encoder."""
+
+    batcher: FrameBatcher
+    encoder: codec.FapEncoder
+
+
 class ClassroomConnection:
     """One participant's socket: protocol state, their synthesis stream and FapEncoder, their hub member."""
 
@@ -115,13 +128,16 @@ class ClassroomConnection:
         self.session = None  # a BatchStream of the app's BatchEngine (frames via _deliver) or a StreamSession
         self.batched = False
         self.fatal: BaseException | None = None  # set from the tick task when this stream's batch failed
-        self.encoder: codec.FapEncoder | None = None
+        self._outs_version = -1
+        self.batch_ms = 0.0  # the batching this participant receives relayed FAP frames with (Hello or default)
         self.fmt: codec.FapFormat | None = None
         self.sample_rate = 16000
         self.model_id = ""
         self.member: Member | None = None
         self.vad = VoiceActivity()
-        self.expected_seq = 0
+        self.audio = None  # wire.hello.AudioDecoder after Hello: PCM16LE or Opus → samples, sequence rules
+        self.outs: dict[int, _FapOut] = {}  # frames per message → this speaker's frames coded for that batching
+        self.own_frames = 1  # frames per message of the participant's own FapFrames (and what they receive)
         self.samples_pushed = 0  # samples fed to self.session: the FAP time base, and ParticipantAudio.first_sample
         self.sender: asyncio.Task | None = None
         self.runner: asyncio.Task | None = None
@@ -152,7 +168,10 @@ class ClassroomConnection:
             if len(data) > limit:
                 raise WireError(ErrorCode.MESSAGE_TOO_LARGE,
                                 f"message of {len(data)} bytes exceeds the limit of {limit} bytes")
-        return codec.decode_client_message(data, max_audio_samples=self.settings.max_audio_chunk_samples)
+        audio = self.audio
+        return codec.decode_client_message(data, max_audio_samples=self.settings.max_audio_chunk_samples,
+                                           encoding=audio.encoding if audio else pb.SAMPLE_ENCODING_PCM16LE,
+                                           sample_rate=audio.sample_rate if audio else 16000)
 
     # ── the conversation ──
 
@@ -181,6 +200,7 @@ class ClassroomConnection:
                 return
             elif case == "end":
                 self.emit(self.session.flush())
+                self.flush_faps()
                 await self.finish()
                 return
             else:
@@ -195,11 +215,19 @@ class ClassroomConnection:
         except ModelError as exc:
             raise WireError(ErrorCode.UNKNOWN_MODEL, f"model {hello.model_id!r} cannot be loaded: {exc}") from None
         engine = getattr(self.ws.app.state, "engine", None)
+        if hello.fap_rate == 0 and self.options.fap_rate > 0:  # rooms: the rate a face needs, not the model's
+            asked = pb.Hello()
+            asked.CopyFrom(hello)
+            asked.fap_rate = min(self.options.fap_rate, float(resolved.model.feature_config.frame_rate))
+            hello = asked
+        self.batch_ms = hello.fap_batch_ms if hello.HasField("fap_batch_ms") else self.options.fap_batch_ms
         opened = open_stream(resolved.model, hello, model_id=resolved.model_id, model_name=resolved.name,
                              max_audio_chunk_samples=self.settings.max_audio_chunk_samples,
-                             make_stream=lambda model, rate: self._open(engine, model, rate))
+                             make_stream=lambda model, rate: self._open(engine, model, rate),
+                             fap_batch_ms=self.options.fap_batch_ms)
         self.session, self.fmt, ready = opened.session, opened.fmt, opened.ready
-        self.encoder = codec.FapEncoder(self.fmt)
+        self.own_frames = opened.frames_per_message
+        self.audio = opened.audio_decoder()
         self.sample_rate, self.model_id = opened.sample_rate, resolved.model_id
         await self.ws.send_bytes(codec.encode_message(pb.ServerMessage(ready=ready)))
 
@@ -228,7 +256,8 @@ class ClassroomConnection:
                                                    f"{self.room!r}")
         info = ParticipantInfo(id=0, display_name=join.display_name, role=join.role, model_id=self.model_id,
                                audio_sample_rate=self.sample_rate, faps=self.fmt.to_pb(),
-                               latency_samples=int(self.session.latency_samples))
+                               latency_samples=int(self.session.latency_samples),
+                               audio_encoding=self.audio.encoding, fap_batch_ms=self.batch_ms)
         try:
             self.member = await self.cluster.join(self.room, info)
         except RoomFullError as exc:
@@ -241,15 +270,16 @@ class ClassroomConnection:
             "role": "teacher" if join.role == pb.ROLE_TEACHER else "student", "node": self.cluster.node}})
 
     async def on_audio(self, chunk: pb.AudioChunk) -> None:
-        self.expected_seq = codec.expect_sequence(self.expected_seq, chunk)
         member = self.member
         if member.info.muted or member.gone:
+            self.audio.skip(chunk)
             return
-        samples = codec.unpack_pcm16(chunk.samples)
+        samples = self.audio.decode(chunk)  # Opus: decoded (with any concealment of lost chunks before it)
         change = self.vad.push(samples, self.sample_rate)
         if change is not None:
             self.cluster.update(member, speaking=change)
-        first_sample = self.samples_pushed
+        # where the chunk itself starts: after the concealment of chunks the speaker lost (a jump a receiver sees)
+        first_sample = self.samples_pushed + self.audio.concealed_samples
         self.cluster.relay(member, codec.encode_message(pb.ServerMessage(
             participant_audio=pb.ParticipantAudio(participant=member.id, audio=chunk, first_sample=first_sample))))
         self.samples_pushed += len(samples)
@@ -259,21 +289,53 @@ class ClassroomConnection:
             self.emit(self.session.push(samples))
 
     def emit(self, block) -> None:
+        """This speaker's new frames: coded once per batching in use in the room, relayed to who receives it."""
         n = len(block)
         if n == 0 or self.member is None:
             return
         member = self.member
+        if block.first_index != self.frames_out:
+            raise RuntimeError(f"the stream produced frame {block.first_index}, expected {self.frames_out}")
+        self._update_outs()
         if member.want_keyframe:
-            self.encoder.force_keyframe()
+            for out in self.outs.values():
+                out.encoder.force_keyframe()
             member.want_keyframe = False
         values = np.asarray(block.values)
-        for start in range(0, n, codec.MAX_FAP_FRAMES_PER_MESSAGE):
-            faps = self.encoder.encode(values[start:start + codec.MAX_FAP_FRAMES_PER_MESSAGE])
-            self.cluster.relay(member, codec.encode_message(pb.ServerMessage(
-                participant_faps=pb.ParticipantFaps(participant=member.id, faps=faps))))
-            if self.options.own_faps:
-                member.queue.put_media(codec.encode_message(pb.ServerMessage(faps=faps)))
+        for frames, out in self.outs.items():
+            self._send(frames, out.batcher.add(values))
         self.frames_out += n
+
+    def flush_faps(self) -> None:
+        """End: the frames still held for a batching go out."""
+        if self.member is not None:
+            for frames, out in self.outs.items():
+                self._send(frames, out.batcher.flush())
+
+    def _update_outs(self) -> None:
+        """One (batcher, encoder) per batching someone in the room receives (+ the speaker's own)."""
+        room = self.cluster.hub.room(self.member.room)
+        if room is None:
+            return
+        if self._outs_version == room.version and self.outs:
+            return
+        wanted = set(room.batchings(self.fmt.fap_rate)) | ({self.own_frames} if self.options.own_faps else set())
+        for frames in [f for f in self.outs if f not in wanted]:
+            del self.outs[frames]  # frames it still holds were for nobody
+        for frames in sorted(wanted - set(self.outs)):
+            self.outs[frames] = _FapOut(FrameBatcher(frames, self.fmt.n_faps),
+                                        codec.FapEncoder(self.fmt, first_frame=self.frames_out))
+        self._outs_version = room.version
+
+    def _send(self, frames: int, parts: list[np.ndarray]) -> None:
+        member, own = self.member, self.options.own_faps and frames == self.own_frames
+        out = self.outs[frames]
+        for part in parts:
+            faps = out.encoder.encode(part)
+            self.cluster.relay_faps(member, frames, self.fmt.fap_rate, codec.encode_message(pb.ServerMessage(
+                participant_faps=pb.ParticipantFaps(participant=member.id, faps=faps))))
+            if own:
+                member.queue.put_media(codec.encode_message(pb.ServerMessage(faps=faps)))
 
     def on_mute(self, muted: bool) -> None:
         speaking = False if muted and self.vad.reset() is False else None

@@ -69,6 +69,8 @@ class AudioDecoder:
     def __init__(self, encoding: int, sample_rate: int) -> None:
         self.encoding, self.sample_rate = int(encoding), int(sample_rate)
         self.expected_seq = 0
+        self.concealed_samples = 0
+        """Of the samples the last ``decode`` returned, how many lead in as concealment of lost chunks."""
         self.opus = None
         if self.encoding == pb.SAMPLE_ENCODING_OPUS:
             from mouthpiece.wire.opus import OpusStreamDecoder
@@ -91,6 +93,7 @@ class AudioDecoder:
         lost = codec.sequence_gap(self.expected_seq, chunk)
         samples = self.opus.decode(chunk.samples, lost=lost, sequence=chunk.sequence)
         self.expected_seq = chunk.sequence + 1
+        self.concealed_samples = self.opus.last_concealed
         return samples
 
 

@@ -147,6 +147,7 @@ class OpusStreamDecoder:
         self.concealed_packets = 0
         self.fec_packets = 0
         self.samples = 0
+        self.last_concealed = 0  # samples of concealment at the start of the last decode's output
 
     def __del__(self) -> None:
         dec, self._dec = getattr(self, "_dec", None), None
@@ -166,6 +167,7 @@ class OpusStreamDecoder:
         where = "Opus packet" if sequence is None else f"AudioChunk {sequence}"
         n = packet_samples(packet, self.sample_rate, sequence=sequence)
         parts = []
+        self.last_concealed = 0
         if lost:
             if lost < 0 or lost > self.max_conceal_packets():
                 raise WireError(ErrorCode.OUT_OF_ORDER, f"{where}: a gap of {lost} Opus packets is more than "
@@ -180,6 +182,7 @@ class OpusStreamDecoder:
             else:
                 parts.append(self._run(None, self._last_samples, 0, where))
             self.concealed_packets += lost
+            self.last_concealed = sum(len(x) for x in parts)
         parts.append(self._run(packet, n, 0, where))
         self._last_samples = n
         self.packets += 1

@@ -224,7 +224,7 @@ class Error(_message.Message):
     def __init__(self, code: _Optional[_Union[ErrorCode, str]] = ..., message: _Optional[str] = ...) -> None: ...
 
 class Participant(_message.Message):
-    __slots__ = ("id", "display_name", "role", "muted", "speaking", "model_id", "audio_sample_rate", "audio_encoding", "faps", "algorithmic_latency_samples")
+    __slots__ = ("id", "display_name", "role", "muted", "speaking", "model_id", "audio_sample_rate", "audio_encoding", "faps", "algorithmic_latency_samples", "fap_batch_ms")
     ID_FIELD_NUMBER: _ClassVar[int]
     DISPLAY_NAME_FIELD_NUMBER: _ClassVar[int]
     ROLE_FIELD_NUMBER: _ClassVar[int]
@@ -235,6 +235,7 @@ class Participant(_message.Message):
     AUDIO_ENCODING_FIELD_NUMBER: _ClassVar[int]
     FAPS_FIELD_NUMBER: _ClassVar[int]
     ALGORITHMIC_LATENCY_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    FAP_BATCH_MS_FIELD_NUMBER: _ClassVar[int]
     id: int
     display_name: str
     role: Role
@@ -245,7 +246,8 @@ class Participant(_message.Message):
     audio_encoding: SampleEncoding
     faps: FapStream
     algorithmic_latency_samples: int
-    def __init__(self, id: _Optional[int] = ..., display_name: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ..., muted: _Optional[bool] = ..., speaking: _Optional[bool] = ..., model_id: _Optional[str] = ..., audio_sample_rate: _Optional[int] = ..., audio_encoding: _Optional[_Union[SampleEncoding, str]] = ..., faps: _Optional[_Union[FapStream, _Mapping]] = ..., algorithmic_latency_samples: _Optional[int] = ...) -> None: ...
+    fap_batch_ms: float
+    def __init__(self, id: _Optional[int] = ..., display_name: _Optional[str] = ..., role: _Optional[_Union[Role, str]] = ..., muted: _Optional[bool] = ..., speaking: _Optional[bool] = ..., model_id: _Optional[str] = ..., audio_sample_rate: _Optional[int] = ..., audio_encoding: _Optional[_Union[SampleEncoding, str]] = ..., faps: _Optional[_Union[FapStream, _Mapping]] = ..., algorithmic_latency_samples: _Optional[int] = ..., fap_batch_ms: _Optional[float] = ...) -> None: ...
 
 class RoomState(_message.Message):
     __slots__ = ("room", "participant_id", "participants")
