@@ -42,11 +42,10 @@ test-client: $(CLIENT_STAMP)
 ## default-model: rebuild the corpus from ../shared/data, retrain models/default, rewrite its model card
 SHARED_AV := ../shared/data/av
 default-model: setup capture-env
-	$(BIN)/mouthpiece corpus build $(SHARED_AV)/grid $(SHARED_AV)/styletalk $(SHARED_AV)/voxceleb2 $(SHARED_AV)/lrs2 \
-		-o data/corpus --neutral most-closed --sync auto --landmark-cache data/landmarks
+	$(BIN)/mouthpiece corpus build $(SHARED_AV)/grid $(SHARED_AV)/grid_s1 $(SHARED_AV)/styletalk $(SHARED_AV)/voxceleb2 \
+		$(SHARED_AV)/lrs2 -o data/corpus --neutral most-closed --sync auto --landmark-cache data/landmarks
 	rm -rf models/default
-	$(BIN)/mouthpiece train --corpus data/corpus --states 16 --preset paper --method posterior --lag 3 --sigma 2 \
-		--name default -o models/default
+	$(BIN)/mouthpiece train --corpus data/corpus --balance --name default -o models/default
 	$(BIN)/python models/make_card.py --corpus data/corpus
 
 clean:

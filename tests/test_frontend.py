@@ -23,7 +23,15 @@ from mouthpiece.features.frontend import (
     stack_context,
 )
 from mouthpiece.synth import StreamSession, SynthesisModel, SynthesisOptions, synthesize
-from mouthpiece.training import FrontEndOptions, TrainOptions, apply_frontend, fit_model, load_corpus_observations
+from mouthpiece.training import (
+    FrontEndOptions,
+    TrainOptions,
+    apply_frontend,
+    balance_speakers,
+    fit_model,
+    load_corpus_observations,
+    select_states,
+)
 
 
 def _random_frontend(rng, d=5, offsets=(-6, -3, 0, 2, 4), p=7) -> FrontEnd:
@@ -271,3 +279,27 @@ def test_stream_batch_refuses_frontend_models_so_the_engine_uses_sessions(fronte
     path, _ = frontend_bundle
     with pytest.raises(InputError, match="front-end"):
         StreamBatch(SynthesisModel.from_bundle(load_bundle(path)))
+
+
+def test_balance_speakers_cuts_the_largest_to_the_next():
+    from mouthpiece.corpus import Observations
+
+    def utt(speaker, k, n):
+        return Observations(f"{speaker}{k}", np.zeros((n, 2)), np.zeros((n, 4)), list(PAPER_FAPS), {"speaker": speaker})
+
+    obs = [utt("big", k, 100) for k in range(20)] + [utt("mid", k, 100) for k in range(3)] + [utt("small", 0, 50)]
+    kept = balance_speakers(obs)
+    frames = {s: sum(len(o) for o in kept if o.meta["speaker"] == s) for s in ("big", "mid", "small")}
+    assert frames == {"big": 300, "mid": 300, "small": 50}
+    assert [o.name for o in kept][:3] == ["big0", "big1", "big2"]  # in corpus order
+
+
+def test_select_states_searches_small_data_and_skips_large(corpus_obs):
+    config, obs = corpus_obs
+    n, scores = select_states(obs, TrainOptions(n_iter=5), FrontEndOptions(n_outputs=8))
+    assert set(scores) == {2, 4, 8} and n in scores and scores[n] == max(scores.values())
+    assert all(-1 <= r <= 1 for r in scores.values())
+    from mouthpiece.corpus import Observations
+
+    long = [Observations("x", np.zeros((70_000, 13)), np.zeros((70_000, 4)), list(PAPER_FAPS), {})]
+    assert select_states(long, TrainOptions(), None) == (8, {})

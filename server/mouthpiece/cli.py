@@ -58,6 +58,18 @@ def _context(text: str):
     return past, future, stride
 
 
+def _states(text: str):
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"states must be a positive integer or auto, got {text!r}")
+    return value
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -67,8 +79,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = FeatureConfig.preset(args.preset)
     observations = load_corpus_observations(args.corpus, config, args.faps)
     print(f"corpus {args.corpus}: {len(observations)} utterances, {sum(len(o) for o in observations)} frames")
+    if args.balance:
+        from .training import balance_speakers
+
+        observations = balance_speakers(observations)
+        print(f"speakers balanced: {len(observations)} utterances, {sum(len(o) for o in observations)} frames kept "
+              "(no speaker beyond the second-largest one's duration)")
     options = TrainOptions(
-        n_states=args.states,
+        n_states=8 if args.states == "auto" else int(args.states),
         covariance_type=args.covariance,
         n_mix=args.mix,
         n_iter=args.iter,
@@ -79,6 +97,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.context is not None:
         past, future, stride = args.context
         frontend = FrontEndOptions(past=past, future=future, stride=stride, n_outputs=args.dims)
+    if args.states == "auto":
+        from dataclasses import replace
+
+        from .training import select_states
+
+        n_states, scores = select_states(observations, options, frontend)
+        options = replace(options, n_states=n_states)
+        searched = ", ".join(f"{n}: r {r:.3f}" for n, r in scores.items()) or "no search above 10 minutes"
+        print(f"states: {n_states} ({searched})")
     bar = tqdm(total=options.n_iter, desc="Baum-Welch", unit="it", file=sys.stderr, disable=None)  # off without a TTY
 
     def progress(iteration: int, log_likelihood: float) -> None:
@@ -228,13 +255,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a joint audio-visual HMM on a corpus")
     p.add_argument("--corpus", required=True, help="folder of NAME.wav + NAME.fap.csv (+ NAME.json)")
-    p.add_argument("--states", type=int, default=8, help="number of HMM states (paper: 16)")
+    p.add_argument("--states", type=_states, default="auto",
+                   help="number of HMM states (paper: 16), or auto: 2, 4 or 8 chosen by inner cross-validation "
+                        "on the training data (8 above 10 minutes)")
     p.add_argument("--preset", default="cepstra",
                    help="audio feature preset: cepstra (log-energy + 12 cepstra, 13 dims), paper (4 dims) or rich (26 dims)")
     p.add_argument("--context", type=_context, default=(12, 6, 4), metavar="PAST,FUTURE,STRIDE",
                    help="front-end context window in feature frames (default 12,6,4: -100..+60 ms every 40 ms); "
                         "'none' feeds the raw features to the HMM as the paper does")
     p.add_argument("--dims", type=int, default=16, help="HMM audio dimensions the front-end projects to")
+    p.add_argument("--balance", action="store_true",
+                   help="pooled corpora: cut every speaker to at most the second-largest speaker's duration")
     p.add_argument("--faps", type=_fap_list, default=[51, 52, 59, 60], help="FAP ids, e.g. 51,52,59,60")
     p.add_argument("--covariance", choices=["full", "diag"], default="full")
     p.add_argument("--mix", type=int, default=1, help="Gaussians per state (paper: 1)")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,80 @@ def fit_model(
     joint = apply_frontend(observations, fitted)
     hmm = fit_hmm(joint, options, progress=progress)
     return LipModel(hmm, fitted, joint[0].audio.shape[1])
+
+
+STATE_CHOICES = (2, 4, 8)
+AUTO_STATES_MAX_FRAMES = 60_000
+"""Above 10 minutes of training data (at 100 frames/s) ``auto`` takes the largest choice without a search."""
+
+
+def select_states(
+    observations: Sequence[Observations],
+    options: TrainOptions,
+    frontend: FrontEndOptions | None,
+    choices: Sequence[int] = STATE_CHOICES,
+    folds: int = 3,
+    sigma_frames: float = 1.6,
+) -> tuple[int, dict[int, float]]:
+    """The number of states for this much data: inner cross-validation over the training utterances
+    (``folds`` contiguous folds, each fit on the rest), scored by the held-out lip correlation (mean r over
+    the visual dimensions) of posterior decoding.  Small recordings (a user's minute) get few states, so
+    full covariances stay well estimated; with more than 10 minutes the largest choice is taken unsearched.
+    Returns ``(n_states, {n_states: inner r})``."""
+    from .synth.offline import SynthesisOptions, synthesize_visual
+
+    total = sum(len(o) for o in observations)
+    if total > AUTO_STATES_MAX_FRAMES:
+        return max(choices), {}
+    pieces = list(observations)
+    if len(pieces) < 2 * folds:  # a few long recordings: 3 s pieces, so that every fold has some
+        pieces = [Observations(f"{o.name}#{a}", o.audio[a:a + 300], o.visual[a:a + 300], o.fap_ids, o.meta)
+                  for o in observations for a in range(0, len(o), 300) if len(o) - a >= 50]
+    if len(pieces) < folds:
+        return max(choices), {}
+    bounds = np.linspace(0, len(pieces), folds + 1).astype(int)
+    scores: dict[int, float] = {}
+    for n in choices:
+        truths, preds = [], []
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            train, test = pieces[:a] + pieces[b:], pieces[a:b]
+            if sum(len(o) for o in train) < 5 * n:
+                continue
+            model = fit_model(train, replace(options, n_states=n), frontend)
+            avmap = model.split()
+            for o in test:
+                truths.append(o.visual)
+                preds.append(synthesize_visual(avmap, o.audio, SynthesisOptions("posterior", sigma_frames),
+                                               frontend=model.frontend))
+        if truths:
+            T, P = np.vstack(truths), np.vstack(preds)
+            rs = [np.corrcoef(T[:, j], P[:, j])[0, 1] for j in range(T.shape[1]) if T[:, j].std() > 0 and P[:, j].std() > 0]
+            scores[n] = float(np.mean(rs)) if rs else float("-inf")
+    best = max(scores, key=lambda n: (scores[n], -n)) if scores else max(choices)
+    return best, scores
+
+
+def balance_speakers(observations: Sequence[Observations], by: str = "speaker",
+                     max_frames: int | None = None) -> list[Observations]:
+    """No speaker dominates a pooled corpus: each keeps its utterances (in order) up to ``max_frames``
+    frames, by default the total of the second-largest speaker (so the largest is cut to the size of the
+    next one and everyone else is kept whole)."""
+    groups: dict[str, list[Observations]] = {}
+    for o in observations:
+        groups.setdefault(str(o.meta.get(by, "unknown")), []).append(o)
+    totals = sorted((sum(len(o) for o in g) for g in groups.values()), reverse=True)
+    if max_frames is None:
+        max_frames = totals[1] if len(totals) > 1 else totals[0]
+    kept = []
+    for g in groups.values():
+        total = 0
+        for o in g:
+            if total >= max_frames:
+                break
+            kept.append(o)
+            total += len(o)
+    order = {id(o): k for k, o in enumerate(observations)}
+    return sorted(kept, key=lambda o: order[id(o)])
 
 
 def load_corpus_observations(
