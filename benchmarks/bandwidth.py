@@ -19,6 +19,12 @@ gives the messages of real time) with the default model, a client streaming real
 that counts every byte of the WebSocket stream after Ready (FapFrames, End, close frame), with and without
 permessage-deflate (which browsers negotiate), with ``Hello.fap_batch_ms`` 0 (one message per frame) and 200.
 
+Rooms (``--live``, the second table; ``--rooms-only`` for just that one): one talker and one listener in a room
+of a live server, the talker's voice as PCM16 or Opus 16 / 24 / 32 kbit/s (PyAV's libopus, CELT ``lowdelay``,
+20 ms packets), FAPs at 100 / 25 fps, the listener's ``Hello.fap_batch_ms`` 0 / 200: the talker's uplink and
+everything the listener receives of that talker (``ParticipantAudio``, ``ParticipantFaps``, presence), per
+second of speech, exact WebSocket framing without deflate.
+
 The "varint" column shows what the same deltas cost as `repeated sint32` (zigzag varints) instead of the
 Rice-coded `residuals` bit stream — the reason the schema uses the latter.
 """
@@ -220,6 +226,115 @@ def live_rates(seconds: float) -> None:
         proc.wait(timeout=30)
 
 
+async def measure_room_live(port: int, pcm16: np.ndarray, *, opus_kbps: int | None = None, fap_rate: float = 25.0,
+                            fap_batch_ms: float = 0.0, speed: float = 4.0, room: str = "bw") -> dict[str, float]:
+    """One speaker and one listener in a room of the server on ``port``: the speaker streams ``pcm16`` (16 kHz) as
+    PCM16 in 20 ms chunks, or as Opus at ``opus_kbps`` (PyAV's libopus, CELT ``lowdelay``, 20 ms packets), paced
+    at ``speed`` × real time; the listener asks for ``fap_batch_ms``. Bits per second of audio, on the wire
+    (WebSocket frame + envelope; masked client frames; no deflate): the talker's uplink, and what the listener
+    receives of that talker (audio, FAPs, all messages)."""
+    import asyncio
+    import time
+
+    from websockets.asyncio.client import connect
+
+    from mouthpiece.wire import opus
+
+    if opus_kbps:
+        payloads = opus.encode_opus(pcm16, SR, bitrate=opus_kbps * 1000, application="lowdelay")
+        encoding = pb.SAMPLE_ENCODING_OPUS
+    else:
+        payloads = [codec.pack_pcm16(pcm16[o:o + 320]) for o in range(0, len(pcm16), 320)]
+        encoding = pb.SAMPLE_ENCODING_PCM16LE
+    seconds = len(payloads) * 0.02
+    url = f"ws://127.0.0.1:{port}/ws/classroom/{room}"
+    join = pb.ClientMessage(join=pb.Join(room=room, display_name="x", role=pb.ROLE_STUDENT))
+    down = {"participant_audio": 0, "participant_faps": 0, "other": 0}
+    async with connect(url, max_size=None, compression=None) as listener, \
+            connect(url, max_size=None, compression=None) as speaker:
+        await listener.send(codec.encode_message(codec.hello(sample_rate=0, fap_batch_ms=fap_batch_ms)))
+        await listener.recv()
+        await listener.send(codec.encode_message(join))
+        await listener.recv()
+        await speaker.send(codec.encode_message(codec.hello(sample_rate=0, encoding=encoding, fap_rate=fap_rate)))
+        await speaker.recv()
+        await speaker.send(codec.encode_message(join))
+        state = codec.decode_server_message(await speaker.recv()).room_state
+        speaker_id = state.participant_id
+
+        async def read() -> None:
+            async for data in listener:
+                msg = codec.decode_server_message(data)
+                case = msg.WhichOneof("message")
+                down[case if case in down else "other"] += len(data) + ws_header(len(data), masked=False)
+                if case == "presence" and msg.presence.event == pb.Presence.EVENT_LEFT \
+                        and msg.presence.participant.id == speaker_id:
+                    return
+
+        async def drain_own() -> None:
+            async for _ in speaker:
+                pass
+
+        reader, own = asyncio.create_task(read()), asyncio.create_task(drain_own())
+        await asyncio.sleep(0.2)
+        down["other"] = 0  # count from the first audio on
+        up, start = 0, time.monotonic()
+        for seq, payload in enumerate(payloads):
+            data = codec.encode_message(codec.audio_chunk(seq, payload))
+            up += len(data) + ws_header(len(data), masked=True)
+            await speaker.send(data)
+            delay = start + (seq + 1) * 0.02 / speed - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+        end = codec.encode_message(codec.end())
+        up += len(end) + ws_header(len(end), masked=True)
+        await speaker.send(end)
+        await asyncio.wait_for(reader, 30)
+        own.cancel()
+    return {"up_bps": 8 * up / seconds, "audio_bps": 8 * down["participant_audio"] / seconds,
+            "fap_bps": 8 * down["participant_faps"] / seconds, "other_bps": 8 * down["other"] / seconds,
+            "listener_bps": 8 * sum(down.values()) / seconds, "seconds": seconds}
+
+
+def room_rates(seconds: float) -> None:
+    """Per talker in a room: PCM16 vs Opus 16/24/32 kbit/s, FAPs at 100/25 fps in 0/200 ms batches."""
+    import asyncio
+    import subprocess
+    import sys
+    import tempfile
+
+    from _common import REPO, free_port, load_speech, wait_for_server
+
+    y, source = load_speech(seconds)
+    pcm = np.clip(np.rint(y * 32768.0), -32768, 32767).astype(np.int16)
+    print(f"\nLive room: {source} ({len(pcm) / SR:.0f} s), default model; one talker, one listener; kbit/s per talker")
+    print("| voice | FAP fps | FAP batch | talker uplink | listener: audio | listener: FAPs | listener: other "
+          "| listener total | vs 500 kbit/s video |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    port, tmp = free_port(), Path(tempfile.mkdtemp())
+    log = tmp / "server.log"
+    env = {**__import__("os").environ, "MOUTHPIECE_DEV_MODE": "true", "MOUTHPIECE_DATA_DIR": str(tmp / "data"),
+           "MOUTHPIECE_DEFAULT_MODEL_DIR": str(REPO / "models" / "default")}
+    proc = subprocess.Popen([sys.executable, "-m", "mouthpiece.api.server", "--port", str(port)], env=env,
+                            stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+    try:
+        wait_for_server(proc, f"http://127.0.0.1:{port}/healthz", log)
+        n = 0
+        for kbps in (None, 16, 24, 32):
+            for fps in (100.0, 25.0):
+                for batch in (0.0, 200.0):
+                    n += 1
+                    r = asyncio.run(measure_room_live(port, pcm, opus_kbps=kbps, fap_rate=fps, fap_batch_ms=batch,
+                                                      room=f"bw{n}"))
+                    voice = f"Opus {kbps} kbit/s" if kbps else "PCM16"
+                    print(f"| {voice} | {fps:g} | {batch:g} ms | {r['up_bps'] / 1000:.1f} | "
+                          f"{r['audio_bps'] / 1000:.1f} | {r['fap_bps'] / 1000:.2f} | {r['other_bps'] / 1000:.2f} | "
+                          f"**{r['listener_bps'] / 1000:.1f}** | {500_000 / r['listener_bps']:.0f}x |", flush=True)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 def audio_rate(chunk_s: float, seconds: float = 10.0) -> dict[str, float]:
     n = int(round(chunk_s * SR))
     chunks = int(seconds / chunk_s)
@@ -238,7 +353,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0, help="length of the synthetic trajectory")
     ap.add_argument("--live", action="store_true", help="also measure on a live server's socket")
     ap.add_argument("--live-seconds", type=float, default=40.0, help="speech streamed per live measurement")
+    ap.add_argument("--room-seconds", type=float, default=20.0, help="speech per live room measurement (16 of them)")
+    ap.add_argument("--rooms-only", action="store_true", help="with --live: only the room table")
     args = ap.parse_args()
+    if args.live and args.rooms_only:
+        room_rates(args.room_seconds)
+        return
     rng = np.random.default_rng(2006)
 
     sources: list[tuple[str, dict[float, np.ndarray]]] = []
@@ -282,6 +402,7 @@ def main() -> None:
 
     if args.live:
         live_rates(args.live_seconds)
+        room_rates(args.room_seconds)
 
     print("\nReferences (per stream)")
     for label, bps in (("PCM16 16 kHz, raw samples", 16000 * 16), ("paper: audio", 30_000 * 8),

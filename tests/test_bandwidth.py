@@ -58,3 +58,19 @@ def test_one_message_per_frame_costs_framing_and_deflate_recovers_some(server, p
     assert deflated["down_bps"] < 0.85 * plain["down_bps"], (plain, deflated)
     # audio up: PCM16 at 16 kHz is 256 kbit/s of samples; framing adds ~1 %, deflate saves a little on speech
     assert 256_000 < plain["up_bps"] < 270_000 and deflated["up_bps"] < plain["up_bps"]
+
+
+def test_a_room_talker_in_opus_costs_a_listener_about_32_kbit_per_second(server, pcm):
+    """One talker in Opus 24 kbit/s (CBR, CELT), FAPs at 25 fps, the listener at 200 ms batches: the voice costs
+    ~24 kbit/s of packets + 50 messages/s of framing, the face ~1.1 kbit/s (ParticipantFaps wraps FapFrames:
+    4 bytes more per message than on /ws/synthesize), far below PCM16 (~265 kbit/s)."""
+    from bandwidth import measure_room_live
+
+    opus = asyncio.run(measure_room_live(server.port, pcm[:10 * 16000], opus_kbps=24, fap_rate=25.0,
+                                         fap_batch_ms=200.0, room="bw-opus"))
+    assert 24_000 < opus["audio_bps"] < 31_000 and opus["up_bps"] < 31_000, opus
+    assert opus["fap_bps"] < 1.2 * TARGET_BPS, opus
+    assert opus["listener_bps"] <= 32_000, opus
+    pcm16 = asyncio.run(measure_room_live(server.port, pcm[:4 * 16000], fap_rate=25.0, fap_batch_ms=0.0,
+                                          room="bw-pcm"))
+    assert pcm16["audio_bps"] > 256_000 and pcm16["fap_bps"] > 2.5 * opus["fap_bps"], pcm16

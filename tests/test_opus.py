@@ -32,6 +32,17 @@ def aligned_corr(a: np.ndarray, b: np.ndarray, delay: int) -> float:
     return float(np.corrcoef(a[:n].astype(float), b[delay:delay + n].astype(float))[0, 1])
 
 
+def test_cbr_holds_the_bitrate_vbr_varies(speech):
+    for app in ("voip", "lowdelay"):
+        cbr = opus.encode_opus(speech, SR, bitrate=24000, application=app)
+        assert {len(p) for p in cbr[1:-1]} == {60}, app  # 24 kbit/s x 20 ms = 60 bytes
+        vbr = opus.encode_opus(speech, SR, bitrate=24000, application=app, vbr=True)
+        assert len({len(p) for p in vbr}) > 10, app
+    assert not any(opus.libopus().opus_packet_has_lbrr(p, len(p))
+                   for p in opus.encode_opus(speech, SR, application="lowdelay"))  # CELT only: no FEC
+    assert opus.encoder_delay_samples(SR, "lowdelay") == 40 and opus.encoder_delay_samples(SR) == 104
+
+
 def test_encoder_makes_20ms_packets_at_the_asked_bitrate(speech, packets):
     seconds = len(speech) / SR
     assert len(packets) == int(np.ceil(len(speech) / 320)) + 1  # + the encoder's look-ahead flushed at the end
@@ -123,8 +134,8 @@ def test_bad_packets_are_clear_errors(packet, code, fragment):
     assert err.value.code is code and "AudioChunk 7" in err.value.message
 
 
-def test_odd_length_opus_chunks_are_valid_but_not_pcm(packets):
-    odd = next(p for p in packets if len(p) % 2)
+def test_odd_length_opus_chunks_are_valid_but_not_pcm(speech):
+    odd = next(p for p in opus.encode_opus(speech, SR, vbr=True) if len(p) % 2)  # VBR: lengths vary
     data = codec.audio_chunk(0, odd).SerializeToString()
     msg = codec.decode_client_message(data, encoding=pb.SAMPLE_ENCODING_OPUS, sample_rate=SR)
     assert msg.audio.samples == odd

@@ -198,8 +198,10 @@ follow CELT far better: r 0.98 against 0.76 for voip at 24 kbit/s (``benchmarks/
 
 
 def encode_opus(samples: np.ndarray, sample_rate: int = 16000, *, bitrate: int = 24000, frame_ms: int = 20,
-                fec: bool = True, packet_loss_percent: int = 10, application: str = "voip") -> list[bytes]:
-    """Mono int16 (or float in [-1, 1]) samples → Opus packets with PyAV's libopus encoder (VBR).
+                fec: bool = True, packet_loss_percent: int = 10, application: str = "voip",
+                vbr: bool = False) -> list[bytes]:
+    """Mono int16 (or float in [-1, 1]) samples → Opus packets with PyAV's libopus encoder (CBR unless ``vbr``:
+    VBR overshoots the asked bitrate by ~5 % on speech, CBR holds it, which is what a bandwidth budget needs).
 
     ``fec`` asks for in-band FEC (SILK's LBRR: ``voip``/``audio`` only). The last partial frame is padded by the
     encoder; the decoded stream starts with the encoder's look-ahead (``encoder_delay_samples``) of near-silence.
@@ -217,7 +219,7 @@ def encode_opus(samples: np.ndarray, sample_rate: int = 16000, *, bitrate: int =
     ctx = av.CodecContext.create("libopus", "w")
     ctx.sample_rate, ctx.layout, ctx.format, ctx.bit_rate = sample_rate, "mono", "s16", int(bitrate)
     ctx.time_base = Fraction(1, sample_rate)
-    ctx.options = {"application": application, "frame_duration": str(frame_ms), "vbr": "on",
+    ctx.options = {"application": application, "frame_duration": str(frame_ms), "vbr": "on" if vbr else "off",
                    "fec": "1" if fec else "0", "packet_loss": str(packet_loss_percent if fec else 0)}
     ctx.open()
     step = sample_rate * frame_ms // 1000
