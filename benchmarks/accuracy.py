@@ -269,13 +269,57 @@ def si_study(grid, others, log, n_folds=5) -> dict:
     return res
 
 
+def markdown(results: dict) -> str:
+    """The tables of docs/lipsync.md from the JSON (``--tables``)."""
+    lines = []
+
+    def table(title, rows, systems):
+        lines.extend([f"### {title}", "", "| | " + " | ".join(systems) + " |", "|---" * (len(systems) + 1) + "|"])
+        for label, res in rows:
+            cells = []
+            for s in systems:
+                cells.append(f"{res[s]['r']:.3f} / {res[s]['nmse']:.2f}" if s in res else "")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+
+    if "grid" in results:
+        table("GRID s1, speaker-dependent: r (FAPs 51/52) / NMSE on 100 unseen clips, by minutes of training",
+              [(f"{k} min", v) for k, v in results["grid"]["curve"].items()], SYSTEMS)
+    if "styletalk" in results:
+        table("StyleTalk speakers, speaker-dependent (4 folds of 6 s segments)",
+              [(f"{k} ({v['seconds']:.0f} s)", v) for k, v in results["styletalk"].items()], SYSTEMS)
+    if "si" in results:
+        si = results["si"]
+        table(f"Speaker-independent: 5 folds of whole speakers ({si['speakers']} speakers, {si['minutes']} min, "
+              "GRID s1 capped)", [("all held-out speakers", si)], SYSTEMS)
+    if "sweeps" in results:
+        sw = results["sweeps"]
+        lines.append(f"### Sweeps on GRID s1 ({sw['train_minutes']} min of training; context ridge "
+                     f"{sw['context-ridge']['r']:.3f} / {sw['context-ridge']['nmse']:.2f})")
+        lines.append("")
+        lines.append("| sweep | value | r / NMSE |")
+        lines.append("|---|---|---|")
+        for k, v in sw["states"].items():
+            lines.append(f"| states | {k} | {v['r']:.3f} / {v['nmse']:.2f} |")
+        for k, v in sw["lead"].items():
+            lines.append(f"| lead (future context) | {k} video frames = {v['future_ms']} ms | {v['r']:.3f} / {v['nmse']:.2f} |")
+        for k, v in sw["decoder"].items():
+            lines.append(f"| decoder | {k} | {v['r']:.3f} / {v['nmse']:.2f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--grid", default=str(REPO / "data" / "corpus_grid_s1"))
     p.add_argument("--others", default=str(REPO / "data" / "corpus_others"))
     p.add_argument("--only", default="grid,styletalk,si,sweeps")
     p.add_argument("--json", default=str(REPO / "docs" / "accuracy.json"))
+    p.add_argument("--tables", action="store_true", help="print the markdown tables of the cached JSON and exit")
     args = p.parse_args(argv)
+    if args.tables:
+        print(markdown(json.loads(Path(args.json).read_text())))
+        return 0
     studies = set(args.only.split(","))
 
     def log(message):

@@ -117,7 +117,9 @@ research-only — do not ship this model commercially without retraining on data
 Regenerate: `make default-model` (corpus build, training and this card).
 """
     (HERE / "MODEL_CARD.md").write_text(text)
-    (HERE / "default_evaluation.json").write_text(json.dumps({k: {m: v[m] for m in ("paper_mse", "nmse", "r")} for k, v in results.items()}, indent=2))
+    evaluation = {k: {"r_lips": round(lip_r(v), 6), **{m: v[m] for m in ("paper_mse", "nmse", "r")}}
+                  for k, v in results.items()}
+    (HERE / "default_evaluation.json").write_text(json.dumps(evaluation, indent=2) + "\n")
     print(text)
 
 

@@ -37,7 +37,9 @@ def manifest():
 
 def test_default_model_loads_with_the_product_loader(bundle, manifest):
     assert bundle.id == manifest["id"] == "default"
-    assert bundle.n_audio == bundle.feature_config.n_features == len(manifest["feature_names"])
+    assert bundle.feature_config.n_features == len(manifest["feature_names"])
+    assert bundle.frontend is not None and bundle.frontend.n_inputs == bundle.feature_config.n_features
+    assert bundle.n_audio == bundle.frontend.n_outputs == manifest["n_audio"]
     assert bundle.hmm.n_states == manifest["hmm"]["n_states"]
 
 
@@ -59,8 +61,8 @@ def test_default_model_animates_real_speech(bundle, manifest):
         pytest.skip(f"real speech not present at {SPEECH} (../shared/data is only in the developers' checkout and CI)")
     samples, sr = load_audio(SPEECH)
     options = SynthesisOptions(manifest["decoder"]["method"], float(manifest["smoothing"]["sigma_frames"]))
-    avmap = bundle.hmm.split(bundle.feature_config.n_features)
-    track = synthesize(avmap, bundle.feature_config, bundle.fap_ids, samples, sr, options)
+    avmap = bundle.hmm.split(bundle.n_audio)
+    track = synthesize(avmap, bundle.feature_config, bundle.fap_ids, samples, sr, options, frontend=bundle.frontend)
     seconds = len(samples) / sr
     assert track.fap_ids == LIP_FAPS and track.rate == bundle.frame_rate
     assert abs(len(track.values) - seconds * track.rate) <= 2
@@ -72,13 +74,21 @@ def test_default_model_animates_real_speech(bundle, manifest):
     assert np.all(values.std(axis=0) > 0.1 * std)  # the lips move with the speech, not a still face
 
 
+def test_default_model_beats_a_loudness_meter_on_unseen_speakers():
+    """The committed speaker-independent figures (models/make_card.py): the lips follow a new voice better
+    than a loudness envelope does (issue 11's first finding was the opposite)."""
+    evaluation = json.loads(EVALUATION.read_text())
+    assert evaluation["hmm"]["r_lips"] > evaluation["loudness"]["r_lips"]
+
+
 def test_model_card_quotes_the_evaluation_file(manifest):
     assert CARD.is_file()
     card = CARD.read_text()
     evaluation = json.loads(EVALUATION.read_text())
-    assert set(evaluation) >= {"hmm", "gmm", "neutral"}
+    assert set(evaluation) >= {"hmm", "gmm", "neutral", "loudness", "context-ridge", "context-gmm"}
     for system, figures in evaluation.items():
-        row = f"| {system} | {figures['paper_mse']:.3f} | {figures['nmse']:.3f} | {figures['r']:.3f} |"
+        row = (f"| {system} | {figures['r_lips']:.3f} | {figures['paper_mse']:.3f} | {figures['nmse']:.3f} "
+               f"| {figures['r']:.3f} |")
         assert row in card, f"MODEL_CARD.md does not quote {system}: {row}"
     training = manifest["training"]
     assert f"{training['utterances']} utterances, {training['minutes']} minutes, {len(training['speakers'])} speakers" in card
