@@ -19,7 +19,11 @@ from test_browser_support import REPO, ensure_dist, print_result, require_browse
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
 
-def test_classroom_two_browsers(tmp_path):
+@pytest.mark.parametrize("query, encoding", [("", "opus"), ("audio=pcm&batch=200", "pcm16")],
+                         ids=["opus", "pcm16-batched"])
+def test_classroom_two_browsers(tmp_path, query, encoding):
+    """Ada speaks in Opus (WebCodecs), relayed untouched, decoded by Bea's AudioDecoder into the same playout path
+    (the mouth checks need speech in the levels of what Bea plays); or PCM16 with 200 ms FAP batches."""
     require_browser()
     ensure_dist()
     import soundfile as sf
@@ -27,8 +31,8 @@ def test_classroom_two_browsers(tmp_path):
     speech, _ = speech_wav(tmp_path / "speech48k.wav")
     silence = tmp_path / "silence48k.wav"
     sf.write(silence, np.zeros(2 * 48000, np.float32), 48000, subtype="PCM_16")
-    args = ["--speech", str(speech), "--silence", str(silence), "--room", "e2e-classroom"]
-    if os.environ.get("MOUTHPIECE_SCREENSHOTS") == "1":
+    args = ["--speech", str(speech), "--silence", str(silence), "--room", "e2e-classroom", "--query", query]
+    if os.environ.get("MOUTHPIECE_SCREENSHOTS") == "1" and not query:
         shots = REPO / "docs" / "screenshots"
         shots.mkdir(parents=True, exist_ok=True)
         args += ["--shots", str(shots)]
@@ -38,4 +42,8 @@ def test_classroom_two_browsers(tmp_path):
     assert not result["failures"], "\n".join(result["failures"])
     assert "Ada (teacher)" in result["presence"]["B"] and "Bea (student)" in result["presence"]["A"]
     assert result["ada"]["chunks"] > 20 and result["ada"]["frames"] > 10
+    assert result["ada"]["encoding"] == encoding and result["uplinkA"]["encoding"] == encoding
+    assert result["ada"]["badPackets"] == 0
+    if encoding == "opus":  # decoded in a Worker: on time although the page renders in software on a busy box
+        assert result["ada"]["decodeLag"] < 1.5, result["ada"]["decodeLag"]
     assert result["leaveSeen"] and result["presenceAfterLeave"] == []

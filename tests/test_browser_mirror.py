@@ -19,12 +19,16 @@ from test_browser_support import REPO, ensure_dist, print_result, require_browse
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
 
-def test_mirror_page_speaks_in_sync(tmp_path):
+@pytest.mark.parametrize("query, uplink", [("", "Opus 24 kbit/s lowdelay"), ("audio=pcm", "PCM16")],
+                         ids=["opus", "pcm16-fallback"])
+def test_mirror_page_speaks_in_sync(tmp_path, query, uplink):
+    """The page sends Opus (WebCodecs AudioEncoder, CELT 24 kbit/s) where the browser has it, PCM16 otherwise
+    (``?audio=pcm`` forces the fallback); either way the face follows the voice within 20 ms."""
     require_browser()
     ensure_dist()
     wav, seconds = speech_wav(tmp_path / "speech48k.wav")
-    args = ["--wav", str(wav), "--wav-seconds", f"{seconds:.3f}"]
-    if os.environ.get("MOUTHPIECE_SCREENSHOTS") == "1":
+    args = ["--wav", str(wav), "--wav-seconds", f"{seconds:.3f}", "--query", query]
+    if os.environ.get("MOUTHPIECE_SCREENSHOTS") == "1" and not query:
         shots = REPO / "docs" / "screenshots"
         shots.mkdir(parents=True, exist_ok=True)
         args += ["--shots", str(shots)]
@@ -33,4 +37,5 @@ def test_mirror_page_speaks_in_sync(tmp_path):
     print_result("mirror", result)
     assert not result["failures"], "\n".join(result["failures"])
     assert result["mic"]["frames"] > 50
+    assert result["uplink"].endswith(uplink), result["uplink"]
     assert abs(result["offsetMs"]["mean"]) <= 20

@@ -19,8 +19,8 @@ const t0 = Date.now();
 const browserA = await launch(speech), browserB = await launch(silence);
 const ok = (cond, msg) => { if (!cond) failures.push(msg); return cond; };
 
-async function joinAs(browser, name, role, label) {
-  const page = await openPage(browser, `${base}/classroom/${room}`, errors, label);
+async function joinAs(browser, name, role, label, query = args.query) {
+  const page = await openPage(browser, `${base}/classroom/${room}${query ? `?${query}` : ''}`, errors, label);
   await page.waitForFunction(() => window.__classroom?.ready === true, null, { timeout: 30000 });
   await page.fill('#name', name);
   await page.selectOption('#role', role);
@@ -31,7 +31,7 @@ async function joinAs(browser, name, role, label) {
 const names = (page) => page.evaluate(() => window.__classroom.participants().map((p) => `${p.name} (${p.role})`));
 
 try {
-  const pageB = await joinAs(browserB, 'Bea', 'student', 'B: ');
+  const pageB = await joinAs(browserB, 'Bea', 'student', 'B: ', args['query-b'] ?? args.query);
   const pageA = await joinAs(browserA, 'Ada', 'teacher', 'A: ');
   result.joinedS = (Date.now() - t0) / 1000;
   await pageB.waitForFunction(() => window.__classroom.participants().some((p) => p.name === 'Ada'), null, { timeout: 15000 });
@@ -46,6 +46,7 @@ try {
   const adaId = await pageB.evaluate(() => window.__classroom.participants().find((p) => p.name === 'Ada').id);
   await pageB.waitForFunction((id) => { const p = window.__classroom.participants().find((q) => q.id === id); return p && p.chunks > 20 && p.frames > 10; }, adaId, { timeout: 60000 });
   result.firstMediaS = (Date.now() - t0) / 1000;
+  result.uplinkA = await pageA.evaluate(() => window.__classroom.uplink());
 
   // Ada's mouth in B's page, sampled against the audio B hears of her
   const probe = `() => {
@@ -54,6 +55,7 @@ try {
     const mx = (a, b) => { let x = -Infinity; for (let t = a; t <= b; t += 0.01) x = Math.max(x, lv.levelAt(t)); return x; };
     const p = c.participants().find((q) => q.id === ${adaId});
     return { d: okd ? Math.round(d * 1000) / 1000 : null, state: dr.state, aud: dr.audible, indicator: p.speaking,
+             level: okd ? Math.round(mx(d - 0.03, d + 0.03)) : null, heard: Math.round(lv.end * 100) / 100,
              speech: okd && mx(d - 0.03, d + 0.03) > -35, silence: okd && d + 0.4 < lv.end && mx(d - 0.4, d + 0.4) < -60 };
   }`;
   await pageB.evaluate(recordFrames, { jitterExpr: `() => window.__classroom.stream(${adaId}).jitter` });

@@ -27,7 +27,7 @@ const errors = [], failures = [], result = { base };
 const t0 = Date.now();
 const browser = await launch(wav);
 try {
-  const page = await openPage(browser, `${base}/`, errors);
+  const page = await openPage(browser, `${base}/${args.query ? `?${args.query}` : ''}`, errors);
   await page.waitForFunction(() => window.__mouthpiece?.ready === true, null, { timeout: 30000 });
   await page.waitForTimeout(300);
   if (shots) await savePng(await page.evaluate(pageCrop, { boxExpr: BOX, canvasSel: '#face' }), join(shots, 'mirror-neutral.png'));
@@ -49,6 +49,7 @@ try {
   }
   result.mic.frames = await page.evaluate(() => window.__mouthpiece.client().framesReceived);
   result.mic.connection = await page.textContent('#st-conn');
+  result.uplink = await page.textContent('#st-model');
   failures.push(...checkMotion(result.mic, 'microphone', { requireSilence: false }));
   if (!(result.mic.frames > 50)) failures.push(`microphone: only ${result.mic.frames} FAP frames received`);
   await page.click('#stop');

@@ -31,8 +31,28 @@ export class StreamPlayer implements PlayoutClock {
     const buf = this.ctx.createBuffer(1, n, this.rate);
     const data = buf.getChannelData(0);
     pcm16ToFloat(pcm, data);
+    this.scheduleBuffer(buf, n, data);
+  }
+
+  /** Decoded audio (an Opus packet) at `rate`, placed as if scheduled when its packet arrived (`arrived`, context
+   * time): the decoder's own latency must not move the anchor, or every slow decode would re-anchor the voice. */
+  playFloat(samples: Float32Array, rate: number, arrived?: number): void {
+    if (samples.length === 0) return;
+    const buf = this.ctx.createBuffer(1, samples.length, rate);
+    buf.copyToChannel(samples as Float32Array<ArrayBuffer>, 0);
+    const n = Math.round((samples.length * this.rate) / rate);
+    if (rate === this.rate) this.scheduleBuffer(buf, n, samples, arrived);
+    else { // levels are kept at the stream's rate: every k-th sample is enough for a 10 ms RMS
+      const k = rate / this.rate, lv = new Float32Array(n);
+      for (let i = 0; i < n; i++) lv[i] = samples[Math.min(samples.length - 1, Math.floor(i * k))];
+      this.scheduleBuffer(buf, n, lv, arrived);
+    }
+  }
+
+  private scheduleBuffer(buf: AudioBuffer, n: number, data: Float32Array, arrived?: number): void {
     const heardBefore = this.now();
-    const at = this.scheduler.schedule(this.samples / this.rate, this.ctx.currentTime, n / this.rate);
+    const now = arrived === undefined ? this.ctx.currentTime : Math.min(arrived, this.ctx.currentTime);
+    const at = this.scheduler.schedule(this.samples / this.rate, now, n / this.rate);
     const heard = this.now();
     if (heard < heardBefore) this.onRewind?.(heard); // after a silence with no audio at all (mute)
     const src = this.ctx.createBufferSource();

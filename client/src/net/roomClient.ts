@@ -2,7 +2,7 @@
 // microphone audio out (AudioUplink; nothing leaves the machine while muted) and the others' Presence,
 // ParticipantAudio and ParticipantFaps in, plus the FapFrames of my own face. Reconnects (ReconnectingSocket)
 // and joins again; the roster is rebuilt from the new RoomState.
-import { AudioUplink } from './audioUplink';
+import { AudioUplink, type OpusUplinkOptions } from './audioUplink';
 import {
   decodeServerMessage, encodeClientMessage, helloMessage, joinMessage, leaveMessage, muteMessage, WireError,
   type AudioChunk, type FapFrames, type FapStream, type Role,
@@ -18,10 +18,14 @@ export interface RoomClientOptions {
   inputRate: number;
   modelId?: string;
   fapRate?: number;
+  /** FAP frames the server holds per message for me (mine and every speaker's), ms; undefined = server default. */
+  fapBatchMs?: number;
+  /** Send Opus (WebCodecs) instead of PCM16: check `opusSupported()` first. */
+  opus?: OpusUplinkOptions;
   factory?: (url: string) => SocketLike;
   timers?: Timers;
   onState?: (state: SocketState | 'joined') => void;
-  onReady?: (info: { modelId: string; modelName: string; fapStream: FapStream; latency: number; sampleRate: number }) => void;
+  onReady?: (info: { modelId: string; modelName: string; fapStream: FapStream; latency: number; sampleRate: number; batch: number }) => void;
   onRoster?: (changes: RosterChange[], roster: Roster) => void;
   /** Another participant's chunk; `firstSample` = its place in their FAP time base (ParticipantAudio.first_sample). */
   onAudio?: (participant: number, chunk: AudioChunk, firstSample: bigint) => void;
@@ -39,11 +43,14 @@ export class RoomClient {
   bytesIn = 0;
   /** Server's algorithmic latency for my model (s); for others only a fallback (Participant carries theirs). */
   latency = 0.1;
+  /** FAP batching in effect for what I receive (s): added to every playout delay. */
+  batch = 0;
   private joined = false;
   private streamStart = 0;
 
   constructor(private readonly opts: RoomClientOptions) {
-    this.uplink = new AudioUplink(opts.inputRate, (d) => this.socket.send(d));
+    this.uplink = new AudioUplink(opts.inputRate, (d) => this.socket.send(d), 5, opts.opus);
+    this.uplink.onError = (m) => opts.onError?.(m);
     this.socket = new ReconnectingSocket({
       url: opts.url,
       ...browserSocketDeps(opts),
@@ -84,7 +91,7 @@ export class RoomClient {
     this.joined = false;
     this.uplink.reset();
     this.streamStart = this.uplink.sentSamples;
-    this.socket.send(encodeClientMessage(helloMessage({ modelId: this.opts.modelId, sampleRate: 0, fapRate: this.opts.fapRate ?? 25 })));
+    this.socket.send(encodeClientMessage(helloMessage({ modelId: this.opts.modelId, sampleRate: 0, fapRate: this.opts.fapRate ?? 25, fapBatchMs: this.opts.fapBatchMs, encoding: this.uplink.encoding })));
   }
 
   private onMessage(raw: unknown): void {
@@ -103,7 +110,8 @@ export class RoomClient {
       case 'ready': {
         const r = m.value;
         this.latency = r.algorithmicLatencySamples / r.sampleRate;
-        this.opts.onReady?.({ modelId: r.modelId, modelName: r.modelName, fapStream: r.faps!, latency: this.latency, sampleRate: r.sampleRate });
+        this.batch = r.fapBatchMs / 1000;
+        this.opts.onReady?.({ modelId: r.modelId, modelName: r.modelName, fapStream: r.faps!, latency: this.latency, sampleRate: r.sampleRate, batch: this.batch });
         this.socket.send(encodeClientMessage(joinMessage({ room: this.opts.room, displayName: this.opts.displayName, role: this.opts.role })));
         if (this.muted) this.socket.send(encodeClientMessage(muteMessage(true)));
         this.uplink.configure(r.sampleRate, r.maxAudioChunkSamples);

@@ -1,6 +1,6 @@
 // Who is in the room, as this client knows it: RoomState (answer to Join) then Presence events. Pure state; the
 // page renders from the changes apply() reports.
-import { PresenceEvent, Role, type FapStream, type Participant, type Presence } from './codec';
+import { PresenceEvent, Role, SampleEncoding, type FapStream, type Participant, type Presence } from './codec';
 
 export interface Member {
   id: number;
@@ -10,6 +10,8 @@ export interface Member {
   speaking: boolean;
   modelId: string;
   audioRate: number;
+  /** Their relayed AudioChunks: PCM16LE samples or Opus packets. */
+  audioEncoding: SampleEncoding;
   faps: FapStream | undefined;
   /** Their model's algorithmic latency (s): the floor of their playout delay; 0 = not told (older server). */
   latency: number;
@@ -21,6 +23,7 @@ export function memberOf(p: Participant): Member {
   return {
     id: p.id, name: p.displayName, role: p.role === Role.TEACHER ? 'teacher' : 'student', muted: p.muted,
     speaking: p.speaking, modelId: p.modelId, audioRate: p.audioSampleRate, faps: p.faps,
+    audioEncoding: p.audioEncoding === SampleEncoding.OPUS ? SampleEncoding.OPUS : SampleEncoding.PCM16LE,
     latency: p.algorithmicLatencySamples / (p.faps?.sampleRate || p.audioSampleRate || 1),
   };
 }

@@ -1,7 +1,7 @@
 // One live synthesis stream over WebSocket /ws/synthesize: Hello -> Ready, audio chunks out (resampled to the
 // model's rate, PCM16), FAP frames in -> decoded -> jitter buffer keyed by audio time. Survives reconnects: each
 // connection is a new server stream, mapped onto the client's continuous audio timeline by its start sample.
-import { AudioUplink } from './audioUplink';
+import { AudioUplink, type OpusUplinkOptions } from './audioUplink';
 import {
   decodeServerMessage, encodeClientMessage, endMessage, FapDecoder, helloMessage, WireError,
   type FapStream,
@@ -18,6 +18,8 @@ export interface SynthClientOptions {
   fapRate?: number;
   /** FAP frames the server holds per message, in ms (fewer bytes, more latency; undefined = server default). */
   fapBatchMs?: number;
+  /** Send Opus (WebCodecs) instead of PCM16: check `opusSupported()` first. */
+  opus?: OpusUplinkOptions;
   /** Extra playout delay beyond the server's algorithmic latency (network jitter), seconds. */
   jitterMargin?: number;
   /** Follow the observed frame arrival (DelayEstimator) instead of a fixed latency + margin. */
@@ -51,7 +53,8 @@ export class SynthClient {
   private modelRate = 16000;
 
   constructor(private readonly opts: SynthClientOptions) {
-    this.uplink = new AudioUplink(opts.inputRate, (d) => this.socket.send(d));
+    this.uplink = new AudioUplink(opts.inputRate, (d) => this.socket.send(d), 5, opts.opus);
+    this.uplink.onError = (m) => opts.onError?.(m);
     this.socket = new ReconnectingSocket({
       url: opts.url,
       ...browserSocketDeps(opts),
@@ -77,7 +80,8 @@ export class SynthClient {
 
   /** Audio time (s, client timeline) of frame `frame` of the current server stream. */
   private frameTime(frameSample: number, rate: number): number {
-    return (this.streamStart + frameSample) / rate;
+    // Opus: the server's time base is the decoded audio, which lags the captured by the encoder's look-ahead
+    return (this.streamStart + frameSample - this.uplink.delaySamples) / rate;
   }
 
   /** Microphone/file audio at inputRate; resampled and sent when connected (dropped while disconnected). */
@@ -89,7 +93,7 @@ export class SynthClient {
     this.ready = false;
     this.uplink.reset();
     this.streamStart = this.uplink.sentSamples;
-    const data = encodeClientMessage(helloMessage({ modelId: this.opts.modelId, sampleRate: 0, fapRate: this.opts.fapRate ?? 25, fapBatchMs: this.opts.fapBatchMs }));
+    const data = encodeClientMessage(helloMessage({ modelId: this.opts.modelId, sampleRate: 0, fapRate: this.opts.fapRate ?? 25, fapBatchMs: this.opts.fapBatchMs, encoding: this.uplink.encoding }));
     this.socket.send(data);
     this.helloBytes += data.length;
   }

@@ -3,15 +3,18 @@
 // every other participant's relayed voice is played and their face animated from their FAP frames against
 // their audio playout clock (RemoteStream). My own tile shows my face from the frames the server computes.
 //   ?server=ws://host:port  WebSocket origin     ?model=ID  my model     ?name=..&role=teacher  prefill the form
+//   ?batch=200  FAP frames per message I receive (ms; < 1 kbit/s per speaker, 200 ms more delay)
+//   ?audio=pcm | ?opus=voip | ?kbps=32  my voice's encoding (default Opus 24 kbit/s CELT where WebCodecs has it)
 import { CaptureClock } from '../audio/playoutClock';
 import { LevelTrack } from '../audio/levelTrack';
 import { startMicCapture, type MicCapture } from '../audio/micCapture';
-import { FapDecoder, Role, type FapStream } from '../net/codec';
+import { FapDecoder, Role, SampleEncoding, type FapStream } from '../net/codec';
 import { JitterBuffer } from '../net/jitterBuffer';
 import { RemoteStream } from '../net/remoteStream';
 import { RoomClient } from '../net/roomClient';
 import type { Member, RosterChange } from '../net/roster';
 import { wsOrigin } from './common';
+import { chooseUplink } from './uplinkChoice';
 import { Tile } from './tile';
 
 const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
@@ -73,7 +76,9 @@ function ensureStream(r: Remote, faps: FapStream | undefined): void {
   if (r.stream || !faps || !ctx || !client) return;
   try {
     // their own model's latency (Participant.algorithmic_latency_samples); mine only if the server did not say
-    r.stream = new RemoteStream(ctx, faps, r.member.audioRate, r.member.latency || client.latency);
+    // + the batching of the frames I receive (Ready.fap_batch_ms), as the mirror adds it
+    r.stream = new RemoteStream(ctx, faps, r.member.audioRate, (r.member.latency || client.latency) + client.batch, 0.06,
+      r.member.audioEncoding);
     r.tile.driver.bind(r.stream.fapIds);
   } catch (e) {
     errorEl.textContent = `participant ${r.member.name}: ${e instanceof Error ? e.message : e}`;
@@ -94,6 +99,8 @@ async function join(): Promise<void> {
   const c = new RoomClient({
     url: `${wsOrigin(params)}/ws/classroom/${room}`, room, displayName: name, role, inputRate: context.sampleRate,
     modelId: params.get('model') ?? '',
+    fapBatchMs: params.has('batch') ? Number(params.get('batch')) : undefined,
+    opus: await chooseUplink(params),
     onState: () => showStatus(),
     onReady: (info) => {
       own.decoder = new FapDecoder(info.fapStream);
@@ -194,11 +201,13 @@ requestAnimationFrame(frame);
   room,
   joined: () => client?.isJoined ?? false,
   selfId: () => client?.roster.selfId ?? -1,
+  uplink: () => (client ? { encoding: client.uplink.opus ? 'opus' : 'pcm16', bytesOut: client.uplink.bytesOut, sentSamples: client.uplink.sentSamples } : null),
   participants: () => [...remotes.values()].map((r) => ({
     id: r.member.id, name: r.member.name, role: r.member.role, muted: r.member.muted, speaking: r.tile.el.classList.contains('speaking'),
     label: r.tile.el.querySelector('figcaption')?.textContent ?? '',
     chunks: r.stream?.player.chunks ?? 0, frames: r.stream?.frames ?? 0, stale: r.stream?.stale ?? 0, lost: r.stream?.lost ?? 0, lostSamples: r.stream?.lostSamples ?? 0,
     latency: r.stream?.latency ?? NaN,
+    encoding: r.member.audioEncoding === SampleEncoding.OPUS ? 'opus' : 'pcm16', badPackets: r.stream?.badPackets ?? 0, decodeLag: r.stream?.decodeLag ?? 0,
     reanchors: r.stream?.player.scheduler.reanchors ?? 0, delay: r.stream?.player.scheduler.delay ?? NaN,
     jitter: r.stream ? { ...r.stream.jitter.stats } : null,
   })),

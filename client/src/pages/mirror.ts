@@ -3,6 +3,7 @@
 //   ?faps=51:60,52:-300 hold a fixed pose (screenshots)
 //   ?server=ws://host:port  WebSocket origin (default: this page's host)
 //   ?model=ID          model to use (default: the server's default model)
+//   ?audio=pcm | ?opus=voip | ?kbps=32   the voice's encoding (default Opus 24 kbit/s CELT where WebCodecs has it)
 import { FaceRenderer } from '../face/renderer';
 import { FaceDriver } from '../face/driver';
 import { PAPER_FAPS } from '../face/faps';
@@ -11,6 +12,8 @@ import { CaptureClock, ContextPlayoutClock, type PlayoutClock } from '../audio/p
 import { LevelTrack } from '../audio/levelTrack';
 import { startMicCapture } from '../audio/micCapture';
 import { wsOrigin } from './common';
+import { chooseUplink, uplinkLabel } from './uplinkChoice';
+import type { OpusUplinkOptions } from '../net/audioUplink';
 
 const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
 const canvas = $<HTMLCanvasElement>('face');
@@ -38,14 +41,16 @@ let streamEnd = Infinity; // a file's duration (s); the microphone has no end
 let mode: 'idle' | 'mic' | 'wav' = 'idle';
 let stopSource: (() => void) | null = null;
 
-function newClient(inputRate: number, live: boolean): SynthClient {
+const uplink = chooseUplink(params);
+
+function newClient(inputRate: number, live: boolean, opus: OpusUplinkOptions | undefined): SynthClient {
   const c = new SynthClient({
-    url: `${wsOrigin(params)}/ws/synthesize`, inputRate, modelId: params.get('model') ?? '',
+    url: `${wsOrigin(params)}/ws/synthesize`, inputRate, modelId: params.get('model') ?? '', opus,
     fapBatchMs: params.has('batch') ? Number(params.get('batch')) : undefined, // ?batch=200: < 1 kbit/s of FAPs
     adaptiveDelay: live, // the microphone: as little delay as the frames allow; a file is played at a fixed delay
     onState: (s) => { ui.conn.textContent = s; },
     onReady: (info) => {
-      ui.model.textContent = `${info.modelName || info.modelId} (${info.fapIds.join(', ')})`;
+      ui.model.textContent = `${info.modelName || info.modelId} (${info.fapIds.join(', ')}) · ${uplinkLabel(opus)}`;
       driver.bind(info.fapIds);
       ui.error.textContent = '';
     },
@@ -59,7 +64,7 @@ async function startMic(): Promise<void> {
   stop();
   const context = new AudioContext();
   ctx = context;
-  const c = newClient(context.sampleRate, true);
+  const c = newClient(context.sampleRate, true, await uplink);
   client = c;
   const track = new LevelTrack(context.sampleRate);
   levels = track;
@@ -88,7 +93,7 @@ async function startWav(file: File): Promise<void> {
   track.push(mono);
   levels = track;
   streamEnd = audio.duration;
-  const c = newClient(audio.sampleRate, false);
+  const c = newClient(audio.sampleRate, false, await uplink);
   client = c;
   c.start();
   // wait for Ready so the playout delay is known, then play the file delayed by it while streaming in real time
