@@ -12,10 +12,10 @@ on held-out frames at 100 frames/s, averaged over the two FAPs; NMSE over the fo
 
 Systems
 - loudness: log-energy, standardised per utterance, smoothed, least squares to each FAP;
-- context-ridge: 13 cepstra standardised per utterance (whole-utterance statistics: non-causal), stacked over
+- context-ridge: log-energy + 20 cepstra (the product's features) standardised per utterance (whole-utterance statistics: non-causal), stacked over
   +-200 ms, ridge with GCV; context-gmm: 16 PCA dims of the same, 16-component joint GMM;
 - hmm-paper: the paper's model (4 raw features, 16 full-covariance states, Viterbi, sigma 2) = the old product;
-- hmm: the product (cepstra preset, causal front-end -100..+60 ms, 16 dims, states auto (2/4/8 by inner
+- hmm: the product (cepstra preset, causal front-end -100..+60 ms, 24 dims, states auto (2/4/8 by inner
   cross-validation below 10 minutes of training data, else 8), posterior, sigma 1.6);
 - hmm-stream: the same model decoded as a live stream (fixed-lag posterior with lag 2), to show the
   streaming cost.

@@ -61,8 +61,8 @@ def test_eval_prints_hmm_and_baselines(workspace, capsys):
 def test_train_defaults_to_the_context_frontend_and_keeps_the_paper_model(workspace, tmp_path):
     root, train, test, model = workspace
     manifest = json.loads((model / "manifest.json").read_text())
-    assert manifest["frontend"]["offsets"] == [-10, -6, -2, 2, 6] and manifest["n_audio"] == 16
-    assert manifest["feature_config"]["n_cepstra"] == 12 and manifest["decoder"] == {"method": "posterior", "lag_frames": 2}
+    assert manifest["frontend"]["offsets"] == [-10, -6, -2, 2, 6] and manifest["n_audio"] == 24
+    assert manifest["feature_config"]["n_cepstra"] == 20 and manifest["decoder"] == {"method": "posterior", "lag_frames": 2}
     paper = tmp_path / "paper"
     assert main(["train", "--corpus", str(train), "--states", "4", "--iter", "5", "--preset", "paper",
                  "--context", "none", "--method", "viterbi", "-o", str(paper)]) == 0

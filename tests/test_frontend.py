@@ -51,26 +51,40 @@ def test_context_offsets_are_anchored_at_the_newest_frame():
 def test_running_normalise_starts_from_the_prior_and_forgets_it():
     rng = np.random.default_rng(0)
     X = rng.normal(5.0, 3.0, size=(4000, 2))
-    Z, mean, var = running_normalise(X, np.zeros(2), np.ones(2), 0, prior_frames=50, memory_frames=500)
-    np.testing.assert_allclose(mean, 5.0, atol=0.6)
-    np.testing.assert_allclose(var, 9.0, rtol=0.3)
-    assert abs(Z[2000:].mean()) < 0.2 and abs(Z[2000:].std() - 1) < 0.2
+    Z, mean, var, _ = running_normalise(X, np.zeros(2), np.ones(2), 0, prior_frames=50, memory_frames=500)
+    # column 1 is not the gate: its statistics are the stream's; column 0 (energy) learns from its louder frames
+    np.testing.assert_allclose(mean[1], 5.0, atol=0.6)
+    np.testing.assert_allclose(var[1], 9.0, rtol=0.3)
+    assert 5.0 < mean[0] < 8.0
+    assert abs(Z[2000:, 1].mean()) < 0.2 and abs(Z[2000:, 1].std() - 1) < 0.2
     # a stream whose statistics equal the prior is normalised by the prior from the first frame
-    Z0, _, _ = running_normalise(X[:1], np.array([5.0, 5.0]), np.array([9.0, 9.0]), 0, 1e9, 1e9)
+    Z0, _, _, _ = running_normalise(X[:1], np.array([5.0, 5.0]), np.array([9.0, 9.0]), 0, 1e9, 1e9)
     np.testing.assert_allclose(Z0[0], (X[0] - 5.0) / 3.0, rtol=1e-6)
 
 
 def test_running_normalise_is_chunking_invariant_bit_for_bit():
     rng = np.random.default_rng(1)
     X = rng.normal(size=(300, 3))
-    whole, m, v = running_normalise(X, np.zeros(3), np.ones(3), 0, 10.0, 80.0)
+    whole, m, v, n = running_normalise(X, np.zeros(3), np.ones(3), 0, 10.0, 80.0, 0.25)
     parts, mean, var, count = [], np.zeros(3), np.ones(3), 0
     for a, b in [(0, 7), (7, 8), (8, 150), (150, 300)]:
-        z, mean, var = running_normalise(X[a:b], mean, var, count, 10.0, 80.0)
-        count += b - a
+        z, mean, var, count = running_normalise(X[a:b], mean, var, count, 10.0, 80.0, 0.25)
         parts.append(z)
     assert np.array_equal(np.vstack(parts), whole)
-    assert np.array_equal(mean, m) and np.array_equal(var, v)
+    assert np.array_equal(mean, m) and np.array_equal(var, v) and count == n < 300  # quiet frames do not update
+
+
+def test_pauses_leave_the_normalisation_alone():
+    """Silence (far below the running energy) neither moves the statistics nor swings the output: a long pause
+    with a codec's faint noise stays a still, quiet input instead of being normalised up to speech."""
+    rng = np.random.default_rng(6)
+    speech = rng.normal([60.0, 0.0], [10.0, 3.0], size=(500, 2))
+    pause = np.column_stack([rng.uniform(-100, -80, 1000), rng.normal(0, 0.1, 1000)])
+    Z, mean, var, count = running_normalise(np.vstack([speech, pause]), np.array([60.0, 0.0]),
+                                            np.array([100.0, 9.0]), 0, 50, 300, np.array([25.0, 2.25]))
+    assert count < 560
+    assert 55.0 < mean[0] < 75.0 and abs(mean[1]) < 1.0  # the pause did not drag the energy mean down
+    assert Z[500:, 0].max() < -6 + 1e-9 or Z[500:, 0].std() < 0.5  # clipped at -Z_LIMIT: a still, silent input
 
 
 def test_stack_context_repeats_the_edges():
@@ -273,12 +287,37 @@ def test_stream_session_with_frontend_equals_offline_synthesis(frontend_bundle, 
     assert short.latency_ms == pytest.approx(16 + 10 * (6 + 2 + 4))
 
 
-def test_stream_batch_refuses_frontend_models_so_the_engine_uses_sessions(frontend_bundle):
+@pytest.mark.parametrize("method", ["posterior", "viterbi"])
+def test_stream_batch_with_a_frontend_equals_one_session_per_stream(frontend_bundle, tmp_path, method):
+    """Three streams of different lengths pushed in different chunks through one StreamBatch give each
+    stream's own StreamSession output (numpy features), the flush included."""
     from mouthpiece.synth.batch import StreamBatch
 
     path, _ = frontend_bundle
-    with pytest.raises(InputError, match="front-end"):
-        StreamBatch(SynthesisModel.from_bundle(load_bundle(path)))
+    model = SynthesisModel.from_bundle(load_bundle(path))
+    make_corpus(tmp_path / "b", 3, seed=5, seconds=2.0)
+    signals = [load_audio(p)[0] for p in sorted((tmp_path / "b").glob("*.wav"))]
+    signals[1] = signals[1][:17_000]
+    batch = StreamBatch(model, method=method, output_rate=25)
+    ids = [batch.add() for _ in signals]
+    got = {i: [] for i in ids}
+    chunks = [320, 480, 1600]
+    at = [0, 0, 0]
+    while any(a < len(y) for a, y in zip(at, signals)):
+        for k, (sid, y) in enumerate(zip(ids, signals)):
+            if at[k] < len(y):
+                batch.push(sid, y[at[k]:at[k] + chunks[k]])
+                at[k] += chunks[k]
+        for sid, block in batch.tick().items():
+            got[sid].append(block.values)
+    for sid in ids:
+        got[sid].append(batch.flush(sid).values)
+    for sid, y in zip(ids, signals):
+        session = StreamSession(model, method=method, output_rate=25, backend="numpy")
+        want = np.vstack([session.push(y[a:a + 640]).values for a in range(0, len(y), 640)] + [session.flush().values])
+        mine = np.vstack([v for v in got[sid] if len(v)])
+        assert mine.shape == want.shape
+        np.testing.assert_allclose(mine, want, rtol=0, atol=1e-6)
 
 
 def test_balance_speakers_cuts_the_largest_to_the_next():

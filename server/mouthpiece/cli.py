@@ -259,11 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of HMM states (paper: 16), or auto: 2, 4 or 8 chosen by inner cross-validation "
                         "on the training data (8 above 10 minutes)")
     p.add_argument("--preset", default="cepstra",
-                   help="audio feature preset: cepstra (log-energy + 12 cepstra, 13 dims), paper (4 dims) or rich (26 dims)")
+                   help="audio feature preset: cepstra (log-energy + 20 cepstra, 21 dims), paper (4 dims) or rich (26 dims)")
     p.add_argument("--context", type=_context, default=(12, 6, 4), metavar="PAST,FUTURE,STRIDE",
                    help="front-end context window in feature frames (default 12,6,4: -100..+60 ms every 40 ms); "
                         "'none' feeds the raw features to the HMM as the paper does")
-    p.add_argument("--dims", type=int, default=16, help="HMM audio dimensions the front-end projects to")
+    p.add_argument("--dims", type=int, default=24, help="HMM audio dimensions the front-end projects to")
     p.add_argument("--balance", action="store_true",
                    help="pooled corpora: cut every speaker to at most the second-largest speaker's duration")
     p.add_argument("--faps", type=_fap_list, default=[51, 52, 59, 60], help="FAP ids, e.g. 51,52,59,60")

@@ -43,7 +43,7 @@ class FrontEndOptions:
     past: int = 12
     future: int = 6
     stride: int = 4
-    n_outputs: int = 16
+    n_outputs: int = 24
     projection: str = "ridge+pca"
     prior_frames: float = 100.0
     memory_frames: float = 300.0

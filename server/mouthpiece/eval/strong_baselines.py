@@ -14,7 +14,8 @@ HMM; these see what a 30-line lip-sync would use:
   with context).
 
 All share ``fit(audio_list, visual_list)`` and ``predict(audio) -> visual`` on per-utterance arrays of raw
-feature frames (the first column log-energy, as :class:`~mouthpiece.features.FeatureConfig` builds them).
+feature frames (the first column log-energy, as :class:`~mouthpiece.features.FeatureConfig` builds them); they
+are given the same features as the model they are compared with (the product: log-energy + 20 cepstra).
 """
 
 from __future__ import annotations

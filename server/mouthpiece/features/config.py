@@ -94,8 +94,9 @@ class FeatureConfig:
 
     @classmethod
     def cepstra(cls) -> FeatureConfig:
-        """Log-energy and 12 cepstra, no deltas: 13 dims, the input of the context front-end."""
-        return cls(n_cepstra=12, energy="log_energy", deltas=0)
+        """Log-energy and 20 cepstra, no deltas: 21 dims, the input of the context front-end (20 cepstra
+        beat 12 by 0.02-0.03 in r on GRID s1 at 1 and 5 minutes of training, docs/lipsync.md)."""
+        return cls(n_cepstra=20, energy="log_energy", deltas=0)
 
     @classmethod
     def preset(cls, name: str) -> FeatureConfig:

@@ -7,13 +7,14 @@ sound they make).  The front-end adds both, causally, so that offline synthesis,
 stream compute the same numbers::
 
     x_t  raw features (FeatureConfig: log-energy + cepstra, per 10 ms frame)
-    z_t  = (x_t - m_t) / sqrt(v_t)                  running mean / variance, warm-started from training
+    z_t  = (x_t - m_t) / sqrt(max(v_t, floor))      running mean / variance, warm-started from training
     s_t  = [z_{t+o} for o in offsets]               context window; frames before 0 repeat frame 0,
                                                     frames past the end repeat the last one
     y_t  = (s_t - center) @ projection              a few dimensions, fitted in training
 
-The running statistics are exponentially weighted with a count-based step:
-``w_t = min(prior_frames + t + 1, memory_frames)``, ``m_t = m_{t-1} + (x_t - m_{t-1}) / w_t`` and
+The running statistics are exponentially weighted with a count-based step over the frames that update them
+(louder than ``GATE_SIGMAS`` below the running mean energy, so that pauses leave them alone):
+``w_t = min(prior_frames + n_t + 1, memory_frames)``, ``m_t = m_{t-1} + (x_t - m_{t-1}) / w_t`` and
 ``v_t = v_{t-1} + ((x_t - m_{t-1}) (x_t - m_t) - v_{t-1}) / w_t``, starting from the training mean and
 variance (``m_{-1}, v_{-1}``) as if ``prior_frames`` frames of them had been seen.  A new voice takes
 over within about ``memory_frames`` frames; the first frames are normalised by the training statistics.
@@ -31,32 +32,49 @@ from ..errors import InputError, ModelError
 
 __all__ = ["FrontEnd", "StreamingFrontEnd", "context_offsets", "fit_frontend", "running_normalise", "stack_context"]
 
-VARIANCE_FLOOR = 1e-6
-"""Floor on running variances relative to the training variance: a constant input never divides by 0."""
+VARIANCE_FLOOR = 0.25
+"""Floor on the running variances, relative to the training variance.  Silence is nearly constant: without
+a floor a long pause (digital zeros, or a codec's faint noise) shrinks the variance until that noise is
+normalised to speech-sized swings and the mouth chatters in silence.  A quarter of the training variance
+(half its standard deviation) keeps silence still and never binds on speech."""
+
+GATE_SIGMAS = 1.0
+"""Statistics are updated only by frames whose first feature (log-energy) is above the running mean minus
+this many running standard deviations: pauses do not drag the normalisation towards silence (which would
+make a long pause look like average speech and move the mouth in it)."""
+
+Z_LIMIT = 6.0
+"""Normalised values are clipped to +-this: input far outside anything seen in training stays bounded."""
 
 
 def running_normalise(
-    X: np.ndarray, mean: np.ndarray, var: np.ndarray, count: int, prior_frames: float, memory_frames: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    X: np.ndarray, mean: np.ndarray, var: np.ndarray, count: int, prior_frames: float, memory_frames: float,
+    var_floor: np.ndarray | float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Normalise frames ``X`` [shape=(T, d)] with running statistics carried in ``(mean, var)``.
 
-    ``count`` frames were seen before ``X[0]`` in this stream.  Returns ``(Z, mean, var)``: the normalised
-    frames and the statistics after the last frame (to carry into the next call).  Chunking-invariant bit
-    for bit: each frame's arithmetic depends only on the carried state and the frame.
+    ``count`` frames have updated the statistics before ``X[0]`` in this stream (only frames louder than
+    ``GATE_SIGMAS`` below the running mean do); ``var_floor`` is the (absolute) least variance a frame is
+    divided by.  Returns ``(Z, mean, var, count)``: the normalised frames (clipped to +-``Z_LIMIT``) and the
+    state after the last frame (to carry into the next call).  Chunking-invariant bit for bit: each
+    frame's arithmetic depends only on the carried state and the frame.
     """
     X = np.asarray(X, dtype=np.float64)
     mean = np.array(mean, dtype=np.float64)
     var = np.array(var, dtype=np.float64)
-    floor = VARIANCE_FLOOR * np.maximum(var, 1e-12)
+    floor = np.asarray(var_floor, dtype=np.float64)
     Z = np.empty_like(X)
     for k in range(len(X)):
-        w = min(prior_frames + count + k + 1, memory_frames)
         x = X[k]
         d = x - mean
-        mean = mean + d / w
-        var = var + (d * (x - mean) - var) / w
+        if d[0] > -GATE_SIGMAS * np.sqrt(max(var[0], floor.flat[0])):
+            w = min(prior_frames + count + 1, memory_frames)
+            count += 1
+            mean = mean + d / w
+            var = var + (d * (x - mean) - var) / w
         Z[k] = (x - mean) / np.sqrt(np.maximum(var, floor))
-    return Z, mean, var
+    np.clip(Z, -Z_LIMIT, Z_LIMIT, out=Z)
+    return Z, mean, var, count
 
 
 def stack_context(Z: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
@@ -130,9 +148,14 @@ class FrontEnd:
         return max(0, -self.offsets[0])
 
     # -- offline ---------------------------------------------------------------------------------------
+    @property
+    def var_floor(self) -> np.ndarray:
+        return VARIANCE_FLOOR * np.asarray(self.init_var)
+
     def normalise(self, X: np.ndarray) -> np.ndarray:
         """Running normalisation of one utterance's raw frames from the warm start."""
-        return running_normalise(X, self.init_mean, self.init_var, 0, self.prior_frames, self.memory_frames)[0]
+        return running_normalise(X, self.init_mean, self.init_var, 0, self.prior_frames, self.memory_frames,
+                                 self.var_floor)[0]
 
     def stacked(self, X: np.ndarray) -> np.ndarray:
         """Normalised, context-stacked frames of one utterance (before the projection)."""
@@ -207,6 +230,7 @@ class StreamingFrontEnd:
         self._mean = np.asarray(fe.init_mean, dtype=np.float64)
         self._var = np.asarray(fe.init_var, dtype=np.float64)
         self._count = 0  # raw frames normalised so far
+        self._updates = 0  # frames that updated the running statistics
         self._z = np.empty((0, fe.n_inputs))  # normalised frames kept for context
         self._z_start = 0  # stream index of _z[0]
         self._emitted = 0  # output frames so far
@@ -221,8 +245,8 @@ class StreamingFrontEnd:
         if len(frames) == 0:
             return self._empty
         fe = self.frontend
-        Z, self._mean, self._var = running_normalise(frames, self._mean, self._var, self._count,
-                                                     fe.prior_frames, fe.memory_frames)
+        Z, self._mean, self._var, self._updates = running_normalise(
+            frames, self._mean, self._var, self._updates, fe.prior_frames, fe.memory_frames, fe.var_floor)
         self._count += len(frames)
         self._z = np.vstack([self._z, Z])
         return self._emit(self._count - fe.lookahead_frames, final=False)

@@ -17,6 +17,10 @@ output ``FapBlock`` is built.  The output of each stream equals a ``StreamSessio
 with the same options to round-off (BLAS products instead of row-wise einsums; Viterbi states are
 identical because the recursion uses the same additions and first-maximiser rule).
 
+A model with an audio front-end runs one :class:`~mouthpiece.features.frontend.StreamingFrontEnd` per
+stream between the features and the log-densities (its recursion is per stream; everything after it is
+batched as before).
+
 Limits: input at the model's sample rate (no resampling), static features only (``deltas == 0``),
 and at most ``max_pending_samples`` pushed per stream between two ticks (push refuses more: the
 buffers are bounded).
@@ -30,6 +34,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..features.onnx_graph import band_kernel, cepstral_kernel, padded_window
+from ..features.frontend import StreamingFrontEnd
 from ..features.reference import as_mono_float
 from ..hmm import kernels
 from .model import SynthesisModel
@@ -69,8 +74,6 @@ class StreamBatch:
         config = model.feature_config
         if config.deltas:
             raise InputError(f"StreamBatch supports static features only (deltas=0), got deltas={config.deltas}")
-        if model.frontend is not None:
-            raise InputError("StreamBatch does not run audio front-ends; the model streams per session")
         self.method = method or model.defaults.method
         if self.method not in ("viterbi", "posterior"):
             raise InputError(f"decoder method must be 'viterbi' or 'posterior', got {self.method!r}")
@@ -111,7 +114,10 @@ class StreamBatch:
         # Ring sizes: samples (power of two), decoder window (L + 1), visual frames for the FIR.
         self._C = 1 << int(np.ceil(np.log2(self.max_pending_samples + self._n_fft + 1)))
         self._R = self.lag_frames + 1
-        self._Rv = 2 * self._radius + self.lag_frames + self._C // self._hop + 8
+        self._frontend = model.frontend
+        lookahead = 0 if self._frontend is None else self._frontend.lookahead_frames
+        self._Rv = 2 * self._radius + self.lag_frames + lookahead + self._C // self._hop + 8
+        self._frontends: list[StreamingFrontEnd | None] = []  # one per slot when the model has a front-end
         self._arange_fir = np.arange(-self._radius, self._radius + 1)
 
         self._ids: dict[int, int] = {}  # stream id -> slot
@@ -220,7 +226,8 @@ class StreamBatch:
             "_ring": ((self._C + self._n_fft,), np.float32),  # [C, C + n_fft) mirrors [0, n_fft)
             "_written": ((), np.int64),  # padded samples in the ring (starts at n_fft // 2 zeros)
             "_received": ((), np.int64),
-            "_n_frames": ((), np.int64),  # feature frames computed (= decoded frames fed)
+            "_n_frames": ((), np.int64),  # feature frames computed
+            "_n_fed": ((), np.int64),  # frames fed to the decoder (= _n_frames without a front-end)
             "_delta": ((N,), np.float64),  # Viterbi scores or forward filter of the newest frame
             "_psi": ((R, N), np.intp),
             "_alpha": ((R, N), np.float64),
@@ -246,6 +253,7 @@ class StreamBatch:
         self._slot_ids = ids
         self._free.extend(range(cap - 1, old - 1, -1))
         self._frames_view = np.lib.stride_tricks.sliding_window_view(self._ring, self._n_fft, axis=1)
+        self._frontends.extend([None] * (cap - old))
         self._cap = cap
 
     def _reset_slot(self, slot: int) -> None:
@@ -253,6 +261,9 @@ class StreamBatch:
         self._written[slot] = self._pad
         self._received[slot] = 0
         self._n_frames[slot] = 0
+        self._n_fed[slot] = 0
+        if self._frontend is not None:
+            self._frontends[slot] = StreamingFrontEnd(self._frontend)
         self._n_visual[slot] = 0
         self._n_smoothed[slot] = 0
         self._pushed[slot] = False
@@ -297,6 +308,7 @@ class StreamBatch:
         first = self._n_frames[slots]
         counts = np.maximum(n_ready - first, 0)
         K = int(counts.sum())
+        audio = None
         if K:
             row_slot = np.repeat(slots, counts)
             row_start = np.cumsum(counts) - counts
@@ -304,6 +316,12 @@ class StreamBatch:
             frames = self._frames_view[row_slot, (t * hop) & (self._C - 1)]  # (K, n_fft) copy
             audio = np.asarray(self._static(frames), dtype=np.float32).astype(np.float64)
             self._n_frames[slots] = first + counts
+        if self._frontend is not None and (K or final):
+            audio, counts = self._through_frontends(slots, counts, audio, final)
+            K = int(counts.sum())
+            row_start = np.cumsum(counts) - counts
+        if K:
+            self._n_fed[slots] += counts
             # 2. one log-density call; conditional means of every state (and component) per frame
             log_b, log_resp = self.model.audio_log_frame_prob(audio)
             means = audio @ self._gains_T
@@ -319,11 +337,26 @@ class StreamBatch:
                 self._decode_flush(int(slot))
         return self._smooth(slots, final)
 
+    def _through_frontends(self, slots, counts, audio, final: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Each stream's new feature rows through its own front-end (and, ``final``, its flush):
+        the HMM frames that became final, grouped by stream in ``slots`` order, and their counts."""
+        out, new_counts, at = [], np.zeros_like(counts), 0
+        for i, slot in enumerate(slots.tolist()):
+            fe = self._frontends[slot]
+            n = int(counts[i])
+            y = fe.push(audio[at:at + n]) if n else fe.push(np.empty((0, fe.frontend.n_inputs)))
+            at += n
+            if final:
+                y = np.vstack([y, fe.flush()])
+            out.append(y)
+            new_counts[i] = len(y)
+        return np.vstack(out), new_counts
+
     def _decode(self, slots, counts, row_start, log_b, means) -> None:
         L, R = self.lag_frames, self._R
         if self.method == "posterior":  # one compiled loop over streams and frames (kernels)
             kernels.fixed_lag_posterior_batch(
-                slots, counts, row_start, self._n_frames[slots], log_b, np.ascontiguousarray(means), self._log_pi,
+                slots, counts, row_start, self._n_fed[slots], log_b, np.ascontiguousarray(means), self._log_pi,
                 self._A, self._log_A, L, self._delta, self._alpha, self._log_b, self._means, self._visual,
                 self._n_visual)
             return
@@ -334,7 +367,7 @@ class StreamBatch:
             m = int(np.count_nonzero(c_sorted > j))
             P = s_sorted[:m]
             rows = r_sorted[:m] + j
-            t = self._n_frames[P] - c_sorted[:m] + j  # frame index of this step per stream
+            t = self._n_fed[P] - c_sorted[:m] + j  # frame index of this step per stream
             pos = t % R
             b = log_b[rows]
             self._means[P, pos] = means[rows]
@@ -360,7 +393,7 @@ class StreamBatch:
     def _decode_flush(self, slot: int) -> None:
         """The remaining pending frames of one ending stream (as the decoders' flush)."""
         L, R = self.lag_frames, self._R
-        n = int(self._n_frames[slot])
+        n = int(self._n_fed[slot])
         pending = min(n, L)
         if pending == 0:
             return
