@@ -4,6 +4,11 @@ audio and FAP frames.
 
     .venv/bin/python benchmarks/classroom.py [--rooms 20 --listeners 30] [--seconds 20] [--small]
                                              [--redis-url redis://127.0.0.1:6379/0] [--bundle B]
+                                             [--opus 24] [--fap-batch-ms 200]
+
+``--opus KBPS``: speakers send Opus packets (PyAV's libopus, CELT lowdelay, CBR, 20 ms: what the browser sends)
+instead of PCM16; the server decodes every speaker before synthesis and relays the packets untouched.
+``--fap-batch-ms``: every listener's Hello.fap_batch_ms (the FAP batching it receives).
 
 Printed per scenario: server CPU (cores, all instances; plus Redis when used), p50/p99 added latency of
 relayed audio (chunk arrives at a listener − the speaker sent it) and of FAP frames (frame for sample t arrives
@@ -34,6 +39,7 @@ from _common import cpu_seconds, free_port, wait_for_server
 
 REPO = Path(__file__).resolve().parents[1]
 SPEECH = REPO.parent / "shared" / "data" / "speech" / "english"
+SERVER_CORES = ""
 
 
 def load_speech() -> np.ndarray:
@@ -69,6 +75,8 @@ def start_server(port: int, data_dir: Path, bundle: Path | None, env_extra: dict
     env.pop("MOUTHPIECE_API_TOKEN", None)
     cmd = [sys.executable, "-m", "mouthpiece.api.server", "--port", str(port), "--data-dir", str(data_dir),
            "--log-level", "warning"]
+    if SERVER_CORES:  # "one core": the server process pinned (taskset), the clients on the rest
+        cmd = ["taskset", "-c", SERVER_CORES, *cmd]
     if bundle is not None:
         cmd += ["--default-model", str(bundle)]
     proc = subprocess.Popen(cmd, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
@@ -78,7 +86,8 @@ def start_server(port: int, data_dir: Path, bundle: Path | None, env_extra: dict
 # ───────────────────────────── clients (worker processes) ─────────────────────────────
 
 
-async def bulk_listener(url: str, room: str, name: str, t_measure: float, stop: asyncio.Event, out: list) -> None:
+async def bulk_listener(url: str, room: str, name: str, t_measure: float, stop: asyncio.Event, out: list,
+                        fap_batch_ms: float = 0.0) -> None:
     """A listener that reads its socket as fast as it can and only counts bytes (no WebSocket parsing): the
     server still frames and sends every message to it, the client costs next to nothing."""
     import base64
@@ -92,7 +101,7 @@ async def bulk_listener(url: str, room: str, name: str, t_measure: float, stop: 
     writer.write((f"GET /ws/classroom/{room} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
                   f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
     await reader.readuntil(b"\r\n\r\n")
-    for msg in (codec.hello(sample_rate=0, fap_rate=25.0),
+    for msg in (codec.hello(sample_rate=0, fap_rate=25.0, fap_batch_ms=fap_batch_ms),
                 pb.ClientMessage(join=pb.Join(room=room, display_name=name, role=pb.ROLE_STUDENT))):
         payload = codec.encode_message(msg)
         mask = os.urandom(4)
@@ -115,35 +124,38 @@ async def bulk_listener(url: str, room: str, name: str, t_measure: float, stop: 
 
 
 async def run_room(room: str, speaker_url: str, listener_urls: list[str], pcm: np.ndarray, offset: int,
-                   seconds: float, chunk: int, start_at: float, warmup_s: float, probes: int = 2) -> dict:
+                   seconds: float, chunk: int, start_at: float, warmup_s: float, probes: int = 2,
+                   packets: list[bytes] | None = None, fap_batch_ms: float = 0.0) -> dict:
     from websockets.asyncio.client import connect
 
     from mouthpiece.wire import codec
     from mouthpiece.wire import stream_pb2 as pb
 
-    hello = codec.encode_message(codec.hello(sample_rate=0, fap_rate=25.0))
+    encoding = pb.SAMPLE_ENCODING_OPUS if packets else pb.SAMPLE_ENCODING_PCM16LE
+    hello = codec.encode_message(codec.hello(sample_rate=0, fap_rate=25.0, fap_batch_ms=fap_batch_ms))
+    speaker_hello = codec.encode_message(codec.hello(sample_rate=0, fap_rate=25.0, encoding=encoding))
     n_chunks = int(seconds * 16000 / chunk)
     sent_at = np.full(n_chunks, np.nan)
     result = {"audio_lat": {"local": [], "remote": []}, "fap_lat": {"local": [], "remote": []},
               "down_bytes": [], "up_bytes": 0, "errors": 0, "audio_got": [], "expected_audio": n_chunks}
 
-    async def join(url: str, name: str):
+    async def join(url: str, name: str, first: bytes = hello):
         ws = await connect(f"{url}/ws/classroom/{room}", max_size=None, compression=None)
-        await ws.send(hello)
+        await ws.send(first)
         ready = codec.decode_server_message(await ws.recv()).ready
         await ws.send(codec.encode_message(pb.ClientMessage(join=pb.Join(
             room=room, display_name=name, role=pb.ROLE_STUDENT))))
         state = codec.decode_server_message(await ws.recv()).room_state
         return ws, ready, state
 
-    speaker, ready, sstate = await join(speaker_url, "speaker")
+    speaker, ready, sstate = await join(speaker_url, "speaker", speaker_hello)
     latency_samples = ready.algorithmic_latency_samples
     period = ready.faps.frame_period_samples
     probe_urls = listener_urls[:probes]
     listeners = [await join(u, f"probe{i}") for i, u in enumerate(probe_urls)]
     stop = asyncio.Event()
     bulk_down: list[int] = []
-    bulk = [asyncio.create_task(bulk_listener(u, room, f"l{i}", start_at + warmup_s, stop, bulk_down))
+    bulk = [asyncio.create_task(bulk_listener(u, room, f"l{i}", start_at + warmup_s, stop, bulk_down, fap_batch_ms))
             for i, u in enumerate(listener_urls[probes:])]
 
     async def drain_speaker():
@@ -190,8 +202,11 @@ async def run_room(room: str, speaker_url: str, listener_urls: list[str], pcm: n
         delay = due - time.monotonic()
         if delay > 0:
             await asyncio.sleep(delay)
-        i0 = (offset + j * chunk) % (len(pcm) - chunk)
-        data = codec.encode_message(codec.audio_chunk(j, pcm[i0:i0 + chunk]))
+        if packets:
+            data = codec.encode_message(codec.audio_chunk(j, packets[(offset // chunk + j) % len(packets)]))
+        else:
+            i0 = (offset + j * chunk) % (len(pcm) - chunk)
+            data = codec.encode_message(codec.audio_chunk(j, pcm[i0:i0 + chunk]))
         sent_at[j] = time.monotonic()
         await speaker.send(data)
         if sent_at[j] >= start_at + warmup_s:
@@ -213,7 +228,7 @@ async def run_room(room: str, speaker_url: str, listener_urls: list[str], pcm: n
     return result
 
 
-def worker(rooms: list[tuple], pcm, seconds, chunk, start_at, warmup_s, out_q) -> None:
+def worker(rooms: list[tuple], pcm, seconds, chunk, start_at, warmup_s, out_q, packets=None, fap_batch_ms=0.0) -> None:
     try:
         import uvloop
 
@@ -222,14 +237,21 @@ def worker(rooms: list[tuple], pcm, seconds, chunk, start_at, warmup_s, out_q) -
         pass
 
     async def main():
-        return await asyncio.gather(*[run_room(*r, pcm, i * 977, seconds, chunk, start_at + 0.004 * i, warmup_s)
+        return await asyncio.gather(*[run_room(*r, pcm, i * 977, seconds, chunk, start_at + 0.004 * i, warmup_s,
+                                               packets=packets, fap_batch_ms=fap_batch_ms)
                                       for i, r in enumerate(rooms)], return_exceptions=True)
 
     out_q.put([r if not isinstance(r, BaseException) else repr(r) for r in asyncio.run(main())])
 
 
 def scenario(name: str, urls: list[str], pids: list[int], extra_pids: list[int], args, pcm) -> dict:
-    chunk = int(16000 * args.chunk_ms / 1000)
+    chunk = int(16 * args.opus_frame_ms) if args.opus else int(16000 * args.chunk_ms / 1000)
+    packets = None
+    if args.opus:
+        from mouthpiece.wire import opus
+
+        packets = opus.encode_opus(pcm, 16000, bitrate=args.opus * 1000, application="lowdelay",
+                                   frame_ms=args.opus_frame_ms)
     rooms = []
     for r in range(args.rooms):
         room = f"bench-{uuid.uuid4().hex[:6]}-{r}"
@@ -242,7 +264,8 @@ def scenario(name: str, urls: list[str], pids: list[int], extra_pids: list[int],
     for w in range(args.workers):
         part = rooms[w::args.workers]
         if part:
-            p = mp.Process(target=worker, args=(part, pcm, args.seconds, chunk, start_at, args.warmup, q))
+            p = mp.Process(target=worker, args=(part, pcm, args.seconds, chunk, start_at, args.warmup, q, packets,
+                                                args.fap_batch_ms))
             p.start()
             procs.append(p)
     time.sleep(max(0.0, start_at + args.warmup - time.monotonic()))
@@ -316,14 +339,21 @@ def main() -> int:
     ap.add_argument("--redis-url", default="redis://127.0.0.1:6379/0")
     ap.add_argument("--bundle", type=Path, help="model (default: models/default)")
     ap.add_argument("--only", choices=["one", "two"], help="run one scenario only")
+    ap.add_argument("--server-cores", default="", help="pin each server to these cores (taskset -c), e.g. 0")
+    ap.add_argument("--opus", type=int, default=0, help="speakers send Opus at this many kbit/s (0: PCM16)")
+    ap.add_argument("--opus-frame-ms", type=int, default=20, choices=[20, 40, 60], help="Opus packet duration")
+    ap.add_argument("--fap-batch-ms", type=float, default=0.0, help="every listener's Hello.fap_batch_ms")
     args = ap.parse_args()
     if args.small:
         args.rooms, args.listeners = 5, 10
+    global SERVER_CORES
+    SERVER_CORES = args.server_cores
     pcm = load_speech()
     tmp = Path(tempfile.mkdtemp(prefix="mouthpiece-classroom-"))
+    voice = f"Opus {args.opus} kbit/s in {args.opus_frame_ms} ms packets" if args.opus else f"PCM16 in {args.chunk_ms:g} ms chunks"
     print(f"classroom benchmark: {args.rooms} rooms × (1 + {args.listeners}), {args.seconds:g} s of speech per "
-          f"speaker, {args.chunk_ms:g} ms chunks, FAPs at 25 fps; {os.cpu_count()} cores shared by servers and "
-          f"{args.workers} client processes")
+          f"speaker, {voice}, FAPs at 25 fps in {args.fap_batch_ms:g} ms batches; {os.cpu_count()} cores shared "
+          f"by servers and {args.workers} client processes")
     results = []
     if args.only in (None, "one"):
         port = free_port()
