@@ -227,9 +227,11 @@ def live_rates(seconds: float) -> None:
 
 
 async def measure_room_live(port: int, pcm16: np.ndarray, *, opus_kbps: int | None = None, fap_rate: float = 25.0,
-                            fap_batch_ms: float = 0.0, speed: float = 4.0, room: str = "bw") -> dict[str, float]:
+                            fap_batch_ms: float = 0.0, speed: float = 4.0, room: str = "bw",
+                            frame_ms: int = 20) -> dict[str, float]:
     """One speaker and one listener in a room of the server on ``port``: the speaker streams ``pcm16`` (16 kHz) as
-    PCM16 in 20 ms chunks, or as Opus at ``opus_kbps`` (PyAV's libopus, CELT ``lowdelay``, 20 ms packets), paced
+    PCM16 in ``frame_ms`` chunks, or as Opus at ``opus_kbps`` (PyAV's libopus, CELT ``lowdelay``, CBR, ``frame_ms``
+    packets), paced
     at ``speed`` × real time; the listener asks for ``fap_batch_ms``. Bits per second of audio, on the wire
     (WebSocket frame + envelope; masked client frames; no deflate): the talker's uplink, and what the listener
     receives of that talker (audio, FAPs, all messages)."""
@@ -241,12 +243,13 @@ async def measure_room_live(port: int, pcm16: np.ndarray, *, opus_kbps: int | No
     from mouthpiece.wire import opus
 
     if opus_kbps:
-        payloads = opus.encode_opus(pcm16, SR, bitrate=opus_kbps * 1000, application="lowdelay")
+        payloads = opus.encode_opus(pcm16, SR, bitrate=opus_kbps * 1000, application="lowdelay", frame_ms=frame_ms)
         encoding = pb.SAMPLE_ENCODING_OPUS
     else:
-        payloads = [codec.pack_pcm16(pcm16[o:o + 320]) for o in range(0, len(pcm16), 320)]
+        step = SR * frame_ms // 1000
+        payloads = [codec.pack_pcm16(pcm16[o:o + step]) for o in range(0, len(pcm16), step)]
         encoding = pb.SAMPLE_ENCODING_PCM16LE
-    seconds = len(payloads) * 0.02
+    seconds = len(payloads) * frame_ms / 1000
     url = f"ws://127.0.0.1:{port}/ws/classroom/{room}"
     join = pb.ClientMessage(join=pb.Join(room=room, display_name="x", role=pb.ROLE_STUDENT))
     down = {"participant_audio": 0, "participant_faps": 0, "other": 0}
@@ -283,7 +286,7 @@ async def measure_room_live(port: int, pcm16: np.ndarray, *, opus_kbps: int | No
             data = codec.encode_message(codec.audio_chunk(seq, payload))
             up += len(data) + ws_header(len(data), masked=True)
             await speaker.send(data)
-            delay = start + (seq + 1) * 0.02 / speed - time.monotonic()
+            delay = start + (seq + 1) * frame_ms / 1000 / speed - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
         end = codec.encode_message(codec.end())
@@ -320,16 +323,17 @@ def room_rates(seconds: float) -> None:
     try:
         wait_for_server(proc, f"http://127.0.0.1:{port}/healthz", log)
         n = 0
-        for kbps in (None, 16, 24, 32):
-            for fps in (100.0, 25.0):
-                for batch in (0.0, 200.0):
-                    n += 1
-                    r = asyncio.run(measure_room_live(port, pcm, opus_kbps=kbps, fap_rate=fps, fap_batch_ms=batch,
-                                                      room=f"bw{n}"))
-                    voice = f"Opus {kbps} kbit/s" if kbps else "PCM16"
-                    print(f"| {voice} | {fps:g} | {batch:g} ms | {r['up_bps'] / 1000:.1f} | "
-                          f"{r['audio_bps'] / 1000:.1f} | {r['fap_bps'] / 1000:.2f} | {r['other_bps'] / 1000:.2f} | "
-                          f"**{r['listener_bps'] / 1000:.1f}** | {500_000 / r['listener_bps']:.0f}x |", flush=True)
+        cases = [(kbps, fps, batch, 20) for kbps in (None, 16, 24, 32) for fps in (100.0, 25.0)
+                 for batch in (0.0, 200.0)]
+        cases += [(24, 25.0, 200.0, 40)]  # 40 ms packets: half the messages, 20 ms more latency
+        for kbps, fps, batch, frame_ms in cases:
+            n += 1
+            r = asyncio.run(measure_room_live(port, pcm, opus_kbps=kbps, fap_rate=fps, fap_batch_ms=batch,
+                                              room=f"bw{n}", frame_ms=frame_ms))
+            voice = (f"Opus {kbps} kbit/s" if kbps else "PCM16") + ("" if frame_ms == 20 else f", {frame_ms} ms")
+            print(f"| {voice} | {fps:g} | {batch:g} ms | {r['up_bps'] / 1000:.1f} | "
+                  f"{r['audio_bps'] / 1000:.1f} | {r['fap_bps'] / 1000:.2f} | {r['other_bps'] / 1000:.2f} | "
+                  f"**{r['listener_bps'] / 1000:.1f}** | {500_000 / r['listener_bps']:.0f}x |", flush=True)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
