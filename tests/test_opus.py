@@ -63,7 +63,7 @@ def test_decoder_equals_pyav_libopus_decoder(packets):
         for frame in ctx.decode(av.Packet(p)):
             assert frame.sample_rate == 48000 and frame.format.name == "s16"
             theirs.append(frame.to_ndarray().reshape(-1))
-    ours = opus.OpusStreamDecoder(48000)
+    ours = opus.OpusStreamDecoder(48000, silence_peak=0)
     mine = np.concatenate([ours.decode(p) for p in packets])
     np.testing.assert_array_equal(mine, np.concatenate(theirs))
 
@@ -179,3 +179,19 @@ def test_hello_accepts_opus_and_names_unknown_encodings():
     with pytest.raises(WireError) as err:
         codec.validate_hello(codec.hello(encoding=7).hello)
     assert err.value.code is ErrorCode.UNSUPPORTED_ENCODING and "7 is unknown" in err.value.message
+
+
+def test_digital_silence_stays_digital_silence(speech):
+    """Silence, speech, silence: CELT decodes the silent packets to +-1-3 LSB; the server passes them on as exact
+    zeros (the face then rests exactly as with PCM16), and leaves the speech alone."""
+    x = np.concatenate([np.zeros(SR, np.int16), speech, np.zeros(2 * SR, np.int16)])
+    packets = opus.encode_opus(x, SR, application="lowdelay")
+    raw, gated = opus.OpusStreamDecoder(SR, silence_peak=0), opus.OpusStreamDecoder(SR)
+    a = [raw.decode(p) for p in packets]
+    b = [gated.decode(p) for p in packets]
+    quiet = [i for i, p in enumerate(a) if 0 < np.abs(p).max() <= opus.DIGITAL_SILENCE_PEAK]
+    assert quiet, "CELT reproduced digital silence exactly: nothing to gate"
+    assert all(not b[i].any() for i in quiet)
+    loud = [i for i, p in enumerate(a) if np.abs(p).max() > opus.DIGITAL_SILENCE_PEAK]
+    assert len(loud) > len(speech) // 320 // 2
+    assert all(np.array_equal(a[i], b[i]) for i in loud)

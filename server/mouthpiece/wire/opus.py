@@ -39,6 +39,11 @@ OPUS_SAMPLE_RATES = (8000, 12000, 16000, 24000, 48000)
 MAX_PACKET_MS = 120
 MAX_PACKET_BYTES = 1275 * 3
 """Longest packet accepted: three maximal 20 ms frames (RFC 6716 allows more in theory; no encoder emits it)."""
+DIGITAL_SILENCE_PEAK = 4
+"""A packet that decodes to no sample above this (|x| <= 4 of 32768, -78 dBFS) was digital silence at the sender:
+CELT reconstructs it as +-1-3 LSB of noise, which the face model's running normalisation and look-ahead turn into
+sub-FAPU drift that crosses quantisation steps (a visibly twitching mouth in silence). Such packets are passed on
+as exact zeros, as a PCM16 client's silence is; any real microphone's noise floor is far above it."""
 MAX_CONCEAL_MS = 1000
 """A sequence gap longer than this is a broken client, not packet loss: OUT_OF_ORDER."""
 
@@ -127,14 +132,16 @@ class OpusStreamDecoder:
     """One mono Opus stream → int16 samples at ``sample_rate``, with loss concealment across sequence gaps.
 
     ``decode(packet, lost=0)``: the samples of ``packet``, preceded by ``lost`` concealed packets (each as long
-    as the last good one) when the caller saw a gap of ``lost`` chunks before it. Counters: ``packets``,
+    as the last good one) when the caller saw a gap of ``lost`` chunks before it. A packet that decodes to no
+    sample above ``silence_peak`` comes out as exact zeros (``DIGITAL_SILENCE_PEAK``; 0 = libopus' output as is). Counters: ``packets``,
     ``concealed_packets``, ``fec_packets`` (of the concealed, recovered from FEC), ``samples``.
     """
 
-    def __init__(self, sample_rate: int = 16000) -> None:
+    def __init__(self, sample_rate: int = 16000, *, silence_peak: int = DIGITAL_SILENCE_PEAK) -> None:
         if sample_rate not in OPUS_SAMPLE_RATES:
             raise AudioError(f"Opus decodes at {OPUS_SAMPLE_RATES} Hz, not {sample_rate}")
         self.sample_rate = int(sample_rate)
+        self.silence_peak = int(silence_peak)
         self._lib = libopus()
         err = ctypes.c_int(0)
         self._dec = self._lib.opus_decoder_create(self.sample_rate, 1, ctypes.byref(err))
@@ -183,7 +190,10 @@ class OpusStreamDecoder:
                 parts.append(self._run(None, self._last_samples, 0, where))
             self.concealed_packets += lost
             self.last_concealed = sum(len(x) for x in parts)
-        parts.append(self._run(packet, n, 0, where))
+        decoded = self._run(packet, n, 0, where)
+        if self.silence_peak and int(np.abs(decoded.astype(np.int32)).max()) <= self.silence_peak:
+            decoded[:] = 0
+        parts.append(decoded)
         self._last_samples = n
         self.packets += 1
         out = parts[0] if len(parts) == 1 else np.concatenate(parts)
