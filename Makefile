@@ -45,7 +45,7 @@ default-model: setup capture-env
 	$(BIN)/mouthpiece corpus build $(SHARED_AV)/grid $(SHARED_AV)/grid_s1 $(SHARED_AV)/styletalk $(SHARED_AV)/voxceleb2 \
 		$(SHARED_AV)/lrs2 -o data/corpus --neutral most-closed --sync auto --landmark-cache data/landmarks
 	rm -rf models/default
-	$(BIN)/mouthpiece train --corpus data/corpus --balance --name default -o models/default
+	$(BIN)/mouthpiece train --corpus data/corpus --balance --preset cepstra12 --dims 16 --name default -o models/default
 	$(BIN)/python models/make_card.py --corpus data/corpus
 
 clean:

@@ -448,6 +448,11 @@ def render_markdown(results: dict) -> str:
         f">= 1) and Pearson r, averaged over FAPs {_fap_list(results)} unless labelled otherwise; all on held-out "
         "segments.",
         "",
+        "**These tables are the paper's model** (raw features, frame-wise baselines on the same features). The "
+        "product's model (causal front-end with context and lead) against the strongest simple baselines (loudness "
+        "envelope, context ridge), on GRID s1's 45 minutes, the StyleTalk speakers and leave-speakers-out folds, is "
+        "in `docs/lipsync.md` (`benchmarks/accuracy.py`).",
+        "",
     ]
     lines += render_target(results)
     lines += render_findings(results)

@@ -99,8 +99,14 @@ class FeatureConfig:
         return cls(n_cepstra=20, energy="log_energy", deltas=0)
 
     @classmethod
+    def cepstra12(cls) -> FeatureConfig:
+        """Log-energy and 12 cepstra, no deltas: 13 dims.  Fewer dimensions for pooled speaker-independent
+        models trained on a few minutes (the default model: r 0.26 vs 0.18 with 20 cepstra, models/MODEL_CARD.md)."""
+        return cls(n_cepstra=12, energy="log_energy", deltas=0)
+
+    @classmethod
     def preset(cls, name: str) -> FeatureConfig:
-        presets = {"paper": cls.paper, "rich": cls.rich, "cepstra": cls.cepstra}
+        presets = {"paper": cls.paper, "rich": cls.rich, "cepstra": cls.cepstra, "cepstra12": cls.cepstra12}
         if name not in presets:
             raise InputError(f"unknown feature preset {name!r}; choose one of {sorted(presets)}")
         return presets[name]()
