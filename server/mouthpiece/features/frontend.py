@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..errors import InputError, ModelError
 
@@ -47,6 +48,24 @@ Z_LIMIT = 6.0
 """Normalised values are clipped to +-this: input far outside anything seen in training stays bounded."""
 
 
+@njit(cache=True)
+def _normalise_kernel(X, mean, var, count, prior_frames, memory_frames, floor, gate, limit, Z):  # pragma: no cover
+    T, d = X.shape
+    for k in range(T):
+        threshold = -gate * np.sqrt(max(var[0], floor[0]))
+        if X[k, 0] - mean[0] > threshold:
+            w = min(prior_frames + count + 1.0, memory_frames)
+            count += 1
+            for j in range(d):
+                delta = X[k, j] - mean[j]
+                mean[j] += delta / w
+                var[j] += (delta * (X[k, j] - mean[j]) - var[j]) / w
+        for j in range(d):
+            z = (X[k, j] - mean[j]) / np.sqrt(max(var[j], floor[j]))
+            Z[k, j] = min(max(z, -limit), limit)
+    return count
+
+
 def running_normalise(
     X: np.ndarray, mean: np.ndarray, var: np.ndarray, count: int, prior_frames: float, memory_frames: float,
     var_floor: np.ndarray | float = 1e-12,
@@ -57,24 +76,16 @@ def running_normalise(
     ``GATE_SIGMAS`` below the running mean do); ``var_floor`` is the (absolute) least variance a frame is
     divided by.  Returns ``(Z, mean, var, count)``: the normalised frames (clipped to +-``Z_LIMIT``) and the
     state after the last frame (to carry into the next call).  Chunking-invariant bit for bit: each
-    frame's arithmetic depends only on the carried state and the frame.
+    frame's arithmetic depends only on the carried state and the frame (one compiled loop, also used offline).
     """
-    X = np.asarray(X, dtype=np.float64)
+    X = np.ascontiguousarray(X, dtype=np.float64)
     mean = np.array(mean, dtype=np.float64)
     var = np.array(var, dtype=np.float64)
-    floor = np.asarray(var_floor, dtype=np.float64)
+    floor = np.broadcast_to(np.asarray(var_floor, dtype=np.float64), mean.shape).copy()
     Z = np.empty_like(X)
-    for k in range(len(X)):
-        x = X[k]
-        d = x - mean
-        if d[0] > -GATE_SIGMAS * np.sqrt(max(var[0], floor.flat[0])):
-            w = min(prior_frames + count + 1, memory_frames)
-            count += 1
-            mean = mean + d / w
-            var = var + (d * (x - mean) - var) / w
-        Z[k] = (x - mean) / np.sqrt(np.maximum(var, floor))
-    np.clip(Z, -Z_LIMIT, Z_LIMIT, out=Z)
-    return Z, mean, var, count
+    count = _normalise_kernel(X, mean, var, int(count), float(prior_frames), float(memory_frames), floor,
+                              float(GATE_SIGMAS), float(Z_LIMIT), Z)
+    return Z, mean, var, int(count)
 
 
 def stack_context(Z: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
