@@ -100,8 +100,8 @@ class FeatureConfig:
 
     @classmethod
     def cepstra12(cls) -> FeatureConfig:
-        """Log-energy and 12 cepstra, no deltas: 13 dims.  Fewer dimensions for pooled speaker-independent
-        models trained on a few minutes (the default model: r 0.26 vs 0.18 with 20 cepstra, models/MODEL_CARD.md)."""
+        """Log-energy and 12 cepstra, no deltas: 13 dims: fewer dimensions for pooled speaker-independent models
+        trained on a few minutes (the default model; docs/lipsync.md says how noisy that comparison is)."""
         return cls(n_cepstra=12, energy="log_energy", deltas=0)
 
     @classmethod
