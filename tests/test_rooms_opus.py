@@ -35,22 +35,8 @@ class Peer(Participant):
     encoding: int = pb.SAMPLE_ENCODING_PCM16LE
     batch_ms: float | None = None
 
-    async def connect(self, **ws_kw) -> Peer:
-        import websockets
-
-        self.ws = await websockets.connect(f"{self.url}/ws/classroom/{self.room}", max_size=None, **ws_kw)
-        await self.ws.send(codec.encode_message(codec.hello(sample_rate=0, encoding=self.encoding,
-                                                            fap_batch_ms=self.batch_ms)))
-        self.ready = codec.decode_server_message(await asyncio.wait_for(self.ws.recv(), 30)).ready
-        await self.ws.send(codec.encode_message(pb.ClientMessage(join=pb.Join(
-            room=self.room, display_name=self.name, role=self.role))))
-        msg = codec.decode_server_message(await asyncio.wait_for(self.ws.recv(), 10))
-        assert msg.WhichOneof("message") == "room_state", msg
-        self.state = msg.room_state
-        for p in self.state.participants:
-            self._learn(p)
-        self._reader = asyncio.create_task(self._read())
-        return self
+    def hello_message(self) -> pb.ClientMessage:
+        return codec.hello(sample_rate=0, encoding=self.encoding, fap_batch_ms=self.batch_ms)
 
     async def stream_packets(self, packets: list[bytes], *, skip: set[int] = frozenset(), speed: float = 4.0) -> int:
         start, n = time.monotonic(), 0

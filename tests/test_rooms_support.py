@@ -48,11 +48,14 @@ class Participant:
     _reader: asyncio.Task | None = None
     _seq: int = 0
 
+    def hello_message(self) -> pb.ClientMessage:
+        return codec.hello(model_id=self.model_id, sample_rate=0)
+
     async def connect(self, **ws_kw) -> Participant:
         import websockets
 
         self.ws = await websockets.connect(f"{self.url}/ws/classroom/{self.room}", max_size=None, **ws_kw)
-        await self.ws.send(codec.encode_message(codec.hello(model_id=self.model_id, sample_rate=0)))
+        await self.ws.send(codec.encode_message(self.hello_message()))
         self.ready = codec.decode_server_message(await asyncio.wait_for(self.ws.recv(), 30)).ready
         await self.ws.send(codec.encode_message(pb.ClientMessage(join=pb.Join(
             room=self.room, display_name=self.name, role=self.role))))
