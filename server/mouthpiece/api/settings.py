@@ -65,7 +65,7 @@ class Settings(BaseSettings):
                           "start-up heap out of the garbage collector (mouthpiece.api.warmup)")
     loop_lag_window_s: float = Field(60.0, gt=0, le=3600, description="/healthz reports the event loop's "
                                      "wake-up lateness (p50/p99/max) over this many seconds")
-    redis_url: str | None = Field(None, description="Redis for cross-instance rooms (later); None = in-process")
+    redis_url: str | None = Field(None, description="Redis for rooms that span several server instances; None = in-process")
     default_model_dir: Path | None = Field(_REPO / "models" / "default",
                                            description="bundle (file or directory) registered as the default")
     client_dist_dir: Path | None = Field(_REPO / "client" / "dist", description="built browser client")

@@ -57,7 +57,7 @@ log = logging.getLogger("mouthpiece.api.ws")
 router = APIRouter()
 
 _SENTINEL = None
-"""How long a too-slow client is given to take its Error and close frame before the socket is dropped."""
+"""Put in the send queue by :meth:`Connection.drain`: the sender stops once everything queued before it is sent."""
 
 
 class SessionCounter:

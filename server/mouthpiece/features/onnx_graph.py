@@ -131,12 +131,6 @@ def delta_kernels(config: FeatureConfig) -> tuple[np.ndarray, ...]:
     )
 
 
-def n_frames_for(n_samples: int, config: FeatureConfig) -> int:
-    """Frames of a centred STFT of ``n_samples`` samples (librosa's count)."""
-    pad = config.n_fft // 2
-    return 1 + (n_samples + 2 * pad - config.n_fft) // config.hop_length
-
-
 # -- graph building ----------------------------------------------------------------------------------
 class _Builder:
     """Collects nodes and initialisers with unique names."""

@@ -40,7 +40,6 @@ __all__ = [
     "log_gaussian_full",
     "log_gaussian_diag",
     "log_mixture_frame_prob",
-    "split_lengths",
     "forward_backward",
     "forward_backward_log",
     "xi_sum",
@@ -211,18 +210,6 @@ def log_normalize(log_x: np.ndarray, axis: int = -1) -> tuple[np.ndarray, np.nda
     m = np.where(np.isfinite(m), m, 0.0)
     lse = np.log(np.sum(np.exp(log_x - m), axis=axis, keepdims=True)) + m
     return log_x - lse, np.squeeze(lse, axis=axis)
-
-
-# --------------------------------------------------------------------------------------------
-# Sequence bookkeeping
-# --------------------------------------------------------------------------------------------
-
-
-def split_lengths(n_frames: int, lengths) -> np.ndarray:
-    """``lengths`` as an int64 array (``None`` -> one sequence of ``n_frames``). No validation."""
-    if lengths is None:
-        return np.array([n_frames], dtype=np.int64)
-    return np.asarray(lengths, dtype=np.int64).reshape(-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -435,7 +422,7 @@ def forward_backward(
 def forward_backward_log(
     log_b: np.ndarray, log_startprob: np.ndarray, log_transmat: np.ndarray, lengths: np.ndarray
 ) -> tuple[float, np.ndarray, np.ndarray]:
-    """Reference log-domain forward-backward (slower; used as fallback and in tests).
+    """Reference log-domain forward-backward (slower; the tests check :func:`forward_backward` against it).
 
     Shapes as :func:`forward_backward`; returns ``(logprob, gamma (T, N), xi_sum (N, N))``.
     """

@@ -453,8 +453,12 @@ class JointHMM:
 
     # ---------------------------------------------------------------- EM
 
-    def _scatter_basis(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Centre X (for accuracy) and precompute per-frame products for the M-step GEMM."""
+    def _scatter_basis(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Centre X (for accuracy) and precompute per-frame products for the M-step GEMM.
+
+        Returns ``(center, Xc, XX)``: XX is ``Xc**2`` (diag), the flattened outer products (full, when they
+        fit in ``_SCATTER_MAX_ELEMENTS``) or None (full, computed per component in the M-step instead).
+        """
         center = X.mean(axis=0)
         Xc = X - center
         T, D = X.shape
@@ -593,11 +597,6 @@ class JointHMM:
     def predict(self, X, lengths=None) -> np.ndarray:
         """Viterbi state path [shape=(T,)]."""
         return self.decode(X, lengths)[1]
-
-    def log_frame_prob(self, X) -> np.ndarray:
-        """Emission log-likelihoods ``log b_i(x_t)`` [shape=(T, N)] (input to the streaming kernels)."""
-        X, _ = self._prepare(X, None)
-        return self._log_frame_prob(X)[0]
 
     def sample(self, n_samples: int = 1, random_state=None) -> tuple[np.ndarray, np.ndarray]:
         """Draw one sequence: ``(X [shape=(n_samples, D)], states [shape=(n_samples,)])``."""

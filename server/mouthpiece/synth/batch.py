@@ -145,10 +145,6 @@ class StreamBatch:
     def __len__(self) -> int:
         return len(self._ids)
 
-    @property
-    def stream_ids(self) -> list[int]:
-        return list(self._ids)
-
     # -- stream management ----------------------------------------------------------------------
     def add(self) -> int:
         """A new stream; returns its id."""

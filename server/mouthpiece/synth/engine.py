@@ -29,7 +29,8 @@ from mouthpiece.synth.stream import FapBlock
 
 log = logging.getLogger("mouthpiece.synth.engine")
 
-Deliver = Callable[[FapBlock], None]
+Deliver = Callable[[FapBlock | None], None]
+"""Receives each tick's FapBlock of one stream, or None once when the stream failed (its batch's tick raised)."""
 
 
 def open_batched_or_session(engine: BatchEngine | None, model, output_rate: float, deliver: Deliver):
@@ -171,10 +172,6 @@ class BatchEngine:
         if len(entry.batch) == 0 and self._entries.get(entry.key) is entry:
             del self._entries[entry.key]
             entry.ticked.fire()
-
-    @property
-    def active_streams(self) -> int:
-        return sum(len(e.batch) for e in self._entries.values())
 
     # ── the tick task ──
 

@@ -59,7 +59,6 @@ LANDMARK_POINTS: dict[str, int] = {
 }
 NOSE_BASE = 2
 NOSTRILS = (98, 327)  # the nostrils' line for MNS0 (as the browser client)
-EYE_OUTER = (33, 263)  # subject's right / left outer eye corner
 STABLE_LANDMARKS: tuple[int, ...] = (
     10, 151, 9, 8, 168, 6, 197, 195, 5, 4,  # forehead midline, nose bridge, nose tip
     33, 133, 362, 263,  # eye corners
@@ -189,26 +188,6 @@ def frontalise(landmarks: np.ndarray, canonical: np.ndarray | None = None,
         out[k] = s * landmarks[k] @ r.T + t
         residual[k] = np.sqrt(np.mean(np.sum((out[k, stable] - target) ** 2, axis=1)))
     return out, residual
-
-
-def align_to_reference(landmarks: np.ndarray, reference: int, stable: Sequence[int] = STABLE_LANDMARKS) -> np.ndarray:
-    """Every frame mapped onto frame ``reference`` of the same clip (the old, per-clip frame).
-
-    Kept for comparison (docs/capture.md): its frame depends on the reference frame's head pose,
-    so two clips of one speaker are measured in different frames.  Use ``frontalise``.
-    """
-    landmarks = np.asarray(landmarks, dtype=float)
-    if landmarks.ndim != 3 or landmarks.shape[2] != 3:
-        raise InputError(f"landmarks must be (n_frames, n_landmarks, 3), got {landmarks.shape}")
-    if not np.all(np.isfinite(landmarks[reference, list(stable)])):
-        raise InputError(f"reference frame {reference} has no face")
-    out, _ = frontalise(landmarks, landmarks[reference], stable)
-    right_eye, left_eye = out[reference, EYE_OUTER[0], :2], out[reference, EYE_OUTER[1], :2]
-    angle = np.arctan2(left_eye[1] - right_eye[1], left_eye[0] - right_eye[0])
-    c, s_ = np.cos(-angle), np.sin(-angle)
-    roll = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-    centre = out[reference, list(stable)].mean(axis=0)
-    return (out - centre) @ roll.T + centre
 
 
 def lip_gap(landmarks: np.ndarray) -> np.ndarray:
