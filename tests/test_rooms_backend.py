@@ -172,6 +172,45 @@ def test_dead_instance_is_dropped_when_its_heartbeat_expires():
     run(main())
 
 
+class _Closable:
+    def __init__(self, hang: bool = False, own_cancel: bool = False) -> None:
+        self.hang, self.own_cancel = hang, own_cancel
+        self.started = asyncio.Event()
+        self.closed = False
+
+    async def aclose(self) -> None:
+        self.started.set()
+        if self.own_cancel:  # a driver that raises a CancelledError of its own while nobody cancels us
+            raise asyncio.CancelledError
+        if self.hang:
+            try:
+                await asyncio.sleep(0.5)  # within _quiet_close's 1 s timeout
+            finally:
+                self.closed = True
+            return
+        self.closed = True
+
+
+def test_quiet_close_lets_the_callers_cancellation_through_after_closing_everything():
+    from mouthpiece.rooms.backend import _quiet_close
+
+    async def main():
+        slow, other = _Closable(hang=True), _Closable()
+        task = asyncio.create_task(_quiet_close(slow, other))
+        await slow.started.wait()
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert task.cancelled()
+        assert slow.closed and other.closed  # the cancellation did not skip the second close
+
+        # a CancelledError that is not a cancellation of the caller stays swallowed, like any close error
+        odd, after = _Closable(own_cancel=True), _Closable()
+        await _quiet_close(odd, after)
+        assert after.closed
+    run(main())
+
+
 @needs_redis
 def test_redis_two_clusters_relay_presence_and_ids():
     async def main():

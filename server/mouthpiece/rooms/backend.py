@@ -333,9 +333,7 @@ class RedisBackend(Backend):
                 if isinstance(channel, bytes):
                     channel = channel.decode()
                 self._dispatch(channel, message["data"])
-        except asyncio.CancelledError:
-            raise
-        except BaseException as exc:  # noqa: BLE001 - any failure: the connection is gone
+        except Exception as exc:  # noqa: BLE001 - any failure: the connection is gone
             if self._connected:
                 log.warning("redis connection lost", extra={"fields": {"url": _safe_url(self.url),
                                                                         "error": f"{type(exc).__name__}: {exc}"}})
@@ -346,16 +344,22 @@ class RedisBackend(Backend):
         self._lost.set()
 
     async def _close_clients(self) -> None:
+        """Stop the reader and close both connections; a cancellation of the caller is re-raised after that."""
+        cancelled = False
         reader, self._reader = self._reader, None
         if reader is not None and reader is not asyncio.current_task():
             reader.cancel()
             try:
                 await reader
-            except (asyncio.CancelledError, Exception):
+            except asyncio.CancelledError:
+                cancelled = _being_cancelled()  # ours, not merely the reader's own end
+            except Exception:  # noqa: BLE001 - the reader died of its own error; it is gone either way
                 pass
         pubsub, client = self._pubsub, self._redis
         self._pubsub = self._redis = None
         await _quiet_close(pubsub, client)
+        if cancelled:
+            raise asyncio.CancelledError
 
     async def disconnect(self) -> None:
         self._connected = False
@@ -454,13 +458,25 @@ class RedisBackend(Backend):
 
 
 async def _quiet_close(*things) -> None:
+    """``aclose()`` each thing, ignoring its errors; a cancellation of the caller is re-raised once all are closed."""
+    cancelled = False
     for thing in things:
         if thing is None:
             continue
         try:
             await asyncio.wait_for(thing.aclose(), timeout=1.0)
-        except BaseException:  # noqa: BLE001 - closing a dead connection may fail in any way
+        except asyncio.CancelledError:
+            cancelled = cancelled or _being_cancelled()  # redis-py may also raise one of its own
+        except Exception:  # noqa: BLE001 - closing a dead connection may fail in any way
             pass
+    if cancelled:
+        raise asyncio.CancelledError
+
+
+def _being_cancelled() -> bool:
+    """True when the current task has a cancellation request pending (not merely a CancelledError seen)."""
+    task = asyncio.current_task()
+    return task is not None and task.cancelling() > 0
 
 
 def _safe_url(url: str) -> str:

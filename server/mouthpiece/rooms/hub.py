@@ -332,10 +332,6 @@ class Hub:
     def room(self, name: str) -> Room | None:
         return self.rooms.get(name)
 
-    def local_ids(self, name: str) -> set[int]:
-        room = self.rooms.get(name)
-        return set(room.local) if room else set()
-
     def check_capacity(self, name: str) -> None:
         room = self.rooms.get(name)
         if room is not None and len(room) >= self.max_participants:
@@ -554,9 +550,7 @@ async def pump(member: Member, send: Callable[[bytes], Awaitable[None]], *,
         try:
             async with asyncio.timeout(stall_timeout_s):
                 await send(data)
-        except asyncio.CancelledError:
-            raise
-        except BaseException as exc:  # noqa: BLE001 - any failure of the transport means the socket is gone
+        except Exception as exc:  # noqa: BLE001 - any failure of the transport means the socket is gone
             queue.discard()
             log.info("receiver socket dead", extra={"fields": {
                 "room": member.room, "id": member.id,
