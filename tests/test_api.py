@@ -21,7 +21,7 @@ from pydantic import ValidationError
 
 from mouthpiece.api.registry import STALE_UPLOAD_S
 from mouthpiece.api.settings import Settings
-from test_api_support import REPO, TOKEN, LiveServer, auth, cached_bundle, make_settings
+from api_support import REPO, TOKEN, LiveServer, auth, cached_bundle, make_settings
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-from test_api_support import REPO, LiveServer, make_settings, speech_samples
+from api_support import REPO, LiveServer, make_settings, speech_samples
 
 sys.path.insert(0, str(REPO / "benchmarks"))
 from bandwidth import TARGET_BPS, measure_live  # noqa: E402

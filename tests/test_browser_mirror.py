@@ -14,7 +14,7 @@ import os
 
 import pytest
 
-from test_browser_support import REPO, ensure_dist, print_result, require_browser, run_driver, running_server, speech_wav
+from browser_support import REPO, ensure_dist, print_result, require_browser, run_driver, running_server, speech_wav
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 

@@ -11,7 +11,7 @@ from mouthpiece.wire import codec, opus
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.codec import ErrorCode, WireError
 from mouthpiece.wire.hello import AudioDecoder
-from test_api_support import speech_samples
+from api_support import speech_samples
 
 SR = 16000
 

@@ -18,9 +18,9 @@ import pytest
 import yaml
 
 from mouthpiece.wire import stream_pb2 as pb
-from test_api_support import cached_bundle, speech_samples
+from api_support import cached_bundle, speech_samples
 from test_rooms_backend import redis_answers
-from test_rooms_support import Participant, eventually, free_port
+from rooms_support import Participant, eventually, free_port
 
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE = REPO / "docker-compose.yml"

@@ -15,9 +15,9 @@ import pytest
 from mouthpiece.wire import codec, opus
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.hello import AudioDecoder
-from test_api_support import LiveServer, cached_bundle, make_settings
+from api_support import LiveServer, cached_bundle, make_settings
 from test_rooms_server import _cleanup_redis, _start_pair, redis_answers  # noqa: F401
-from test_rooms_support import Participant, eventually
+from rooms_support import Participant, eventually
 
 pytestmark = pytest.mark.timeout(240)
 JOINED, LEFT = pb.Presence.EVENT_JOINED, pb.Presence.EVENT_LEFT

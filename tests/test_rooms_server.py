@@ -14,9 +14,9 @@ import pytest
 
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
-from test_api_support import LiveServer, cached_bundle, make_settings, speech_samples
+from api_support import LiveServer, cached_bundle, make_settings, speech_samples
 from test_rooms_backend import OwnRedis, redis_answers
-from test_rooms_support import Participant, ServerProcess, SilentClient, eventually
+from rooms_support import Participant, ServerProcess, SilentClient, eventually
 
 JOINED, LEFT, UPDATED = pb.Presence.EVENT_JOINED, pb.Presence.EVENT_LEFT, pb.Presence.EVENT_UPDATED
 

@@ -27,7 +27,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from mouthpiece.wire import codec
-from test_api_support import REPO, speech_samples
+from api_support import REPO, speech_samples
 
 pytestmark = pytest.mark.timeout(300)
 

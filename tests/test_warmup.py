@@ -13,7 +13,7 @@ import pytest
 from mouthpiece.api.looplag import LoopLagMonitor, lag_summary
 from mouthpiece.api.registry import Registry
 from mouthpiece.api.warmup import exercise_model, freeze_heap, quiet_noise, warm_up
-from test_api_support import LiveServer, cached_bundle, make_settings
+from api_support import LiveServer, cached_bundle, make_settings
 
 pytestmark = pytest.mark.timeout(120)
 

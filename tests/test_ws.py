@@ -17,7 +17,7 @@ from websockets.exceptions import ConnectionClosed
 from mouthpiece.wire import codec
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.codec import CloseCode
-from test_api_support import FAPS, LiveServer, auth, cached_bundle, make_settings, speech_samples
+from api_support import FAPS, LiveServer, auth, cached_bundle, make_settings, speech_samples
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -212,7 +212,7 @@ def test_uploaded_model_streams_and_offline_equals_stream_with_long_lag(server, 
     from mouthpiece.bundle import load_bundle
     from mouthpiece.features.onnx_graph import OnnxFeatureExtractor
     from mouthpiece.synth import SynthesisOptions, synthesize
-    from test_api_support import build_bundle
+    from api_support import build_bundle
 
     path = build_bundle(tmp_path / "long.mpb", model_id="long-lag", seed=3, lag_frames=5000)
     with httpx.Client(base_url=server.http, timeout=60) as http:

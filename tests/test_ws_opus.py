@@ -13,7 +13,7 @@ from mouthpiece.wire import codec, opus
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.codec import CloseCode, ErrorCode
 from mouthpiece.wire.hello import AudioDecoder
-from test_api_support import LiveServer, make_settings
+from api_support import LiveServer, make_settings
 from test_ws import converse, decode_stream, default_bundle, expect_error, pcm, run  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(240)
