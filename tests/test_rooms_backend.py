@@ -53,6 +53,23 @@ async def wait_for(predicate, timeout: float = 5.0, what: str = "condition") -> 
         await asyncio.sleep(0.01)
 
 
+async def redis_subscribed(channel: str, url: str = REDIS_URL, timeout: float = 5.0) -> None:
+    """Wait until the Redis server counts a subscriber of ``channel``."""
+    import redis.asyncio as aioredis
+
+    r = aioredis.Redis.from_url(url)
+    try:
+        async def count() -> int:
+            return dict(await r.pubsub_numsub(channel)).get(channel.encode(), 0)
+        deadline = time.monotonic() + timeout
+        while await count() == 0:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no subscriber of {channel!r} within {timeout} s")
+            await asyncio.sleep(0.01)
+    finally:
+        await r.aclose()
+
+
 def audio_message(pid: int, seq: int) -> bytes:
     return codec.encode_message(pb.ServerMessage(participant_audio=pb.ParticipantAudio(
         participant=pid, audio=pb.AudioChunk(sequence=seq, samples=b"\x01\x00" * 160))))
@@ -244,7 +261,7 @@ def test_redis_backend_interface():
         await backend.connect()
         try:
             async with backend.subscribe(prefix + "ch") as sub:
-                await asyncio.sleep(0.05)
+                await redis_subscribed(prefix + "ch")  # SUBSCRIBE is not confirmed before a PUBLISH on another link
                 await backend.publish(prefix + "ch", b"\x00binary\xff")
                 await backend.publish_many([(prefix + "ch", b"two"), (prefix + "other", b"no")])
                 it = aiter(sub)

@@ -226,7 +226,9 @@ def test_pump_sends_counts_and_a_dead_socket_is_removed_and_others_told():
         hub.relay("r", b"media", exclude=1)  # for b: its socket is dead
         await asyncio.wait_for(tb, 1)
         assert removed == [2] and hub.removed_dead == 1
-        await asyncio.sleep(0.01)
+        async with asyncio.timeout(1):  # a's pump sends b's LEFT
+            while not sent:
+                await asyncio.sleep(0)
         assert [codec.decode_server_message(d).presence.event for d in sent] == [LEFT]
         assert a.queue.sent == 1 and a.queue.sent_bytes == len(sent[0])
         hub.leave(a)
