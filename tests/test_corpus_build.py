@@ -235,6 +235,46 @@ def test_corpus_build_command_through_main(marker_lab, tmp_path: Path, capsys) -
     assert capsys.readouterr().err.startswith("mouthpiece corpus: error:")
 
 
+def test_language_style_and_sex_are_inputs_of_the_build(marker_lab, tmp_path: Path, capsys) -> None:
+    """Flags set them for the build, a folder's metadata.json overrides them for its recordings, and the
+    corpus reader and `mouthpiece experiment`'s grouping see the values."""
+    import shutil
+
+    from mouthpiece.eval.experiments import by_meta
+
+    lab, _ = marker_lab
+    src = tmp_path / "src"
+    for folder, clip in (("lab", "long.avi"), ("zh", "short.avi")):
+        (src / folder).mkdir(parents=True)
+        shutil.copy(lab / clip, src / folder / clip)
+    (src / "zh" / "metadata.json").write_text(json.dumps({"language": "zh", "sex": "f"}))
+    out = tmp_path / "corpus"
+    assert main(["corpus", "build", str(src), "-o", str(out), "--tracker", "markers", "--sync", "off",
+                 "--language", "fr", "--style", "singing", "--sex", "m"]) == 0
+    meta = {name: json.loads((out / f"{name}.json").read_text()) for name in ("lab_long", "zh_short")}
+    assert [meta["lab_long"][k] for k in ("language", "style", "sex")] == ["fr", "singing", "m"]
+    assert [meta["zh_short"][k] for k in ("language", "style", "sex")] == ["zh", "singing", "f"]
+    observations = [load_observations(u, FeatureConfig.paper(), [51, 52]) for u in list_corpus(out)]
+    assert {k: sorted(o.name for o in v) for k, v in by_meta(observations, "language").items()} == {
+        "fr": ["lab_long"], "zh": ["zh_short"]}
+    assert sorted(by_meta(observations, "sex")) == ["f", "m"]
+    # without any input: the old defaults, and no sex key at all
+    build_corpus([src / "lab"], tmp_path / "plain", tracker="markers", sync="off")
+    plain = json.loads((tmp_path / "plain" / "lab_long.json").read_text())
+    assert plain["language"] == "en" and plain["style"] == "speaking" and "sex" not in plain
+    # a bad metadata.json fails its folder's recordings with the reason, the others are still built
+    (src / "zh" / "metadata.json").write_text(json.dumps({"language": "zh", "accent": "north"}))
+    summary = build_corpus([src], tmp_path / "bad", tracker="markers", sync="off")
+    assert [u.name for u in summary.utterances] == ["lab_long"]
+    assert summary.failures == [{"source": str((src / "zh" / "short.avi").resolve()),
+                                 "reason": f"{(src / 'zh' / 'metadata.json').resolve()}: unknown key(s) accent; "
+                                           "allowed: language, style, sex"}]
+    capsys.readouterr()
+    # an empty value on the command line: a one-line error, exit status 2
+    assert main(["corpus", "build", str(src), "-o", str(tmp_path / "x"), "--language", " "]) == 2
+    assert "language must be a non-empty string" in capsys.readouterr().err
+
+
 def test_corpus_command_says_what_is_missing_when_it_cannot_load(monkeypatch, capsys) -> None:
     monkeypatch.setitem(sys.modules, "mouthpiece.video.corpus", None)  # as if the module could not be imported
     assert main(["corpus", "build", "src", "-o", "out"]) == 2

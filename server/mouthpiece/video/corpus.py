@@ -6,7 +6,7 @@ layout the trainer reads (``mouthpiece.corpus``):
 * ``NAME.wav`` -- the audio, mono, at its native rate (the trainer resamples to the model's);
 * ``NAME.fap.csv`` -- ``time_s,fap51,fap52,fap59,fap60,...`` in FAPU at the *video* frame rate
   (EMA: the coil rate); the trainer resamples it to the audio feature rate;
-* ``NAME.json`` -- ``{"speaker", "language", "style", "source", "fps", "fapu", "frames",
+* ``NAME.json`` -- ``{"speaker", "language", "style", ["sex",] "source", "fps", "fapu", "frames",
   "frames_lost", ...}``;
 
 and ``corpus.json``, the summary (speakers, minutes, frames read / tracked / lost / written,
@@ -20,6 +20,12 @@ utterance into its tracked parts (``NAME.p1``, ``NAME.p2``, ...), parts shorter 
 Sources recognised: ``.mpg .mp4 .avi .mov .mkv .webm`` (video with audio), ``.mat`` (Haskins
 EMA), ``.ema`` (MOCHA EMA, with the ``.wav`` beside it).  Speaker ids come from the naming of
 the data in ``../shared/data`` (see ``speaker_id``).
+
+Language, style and sex (the conditions ``mouthpiece experiment`` compares, paper Tables 5-7) are inputs:
+``build_corpus(..., language=, style=, sex=)`` (``--language``, ``--style``, ``--sex``) for every recording of
+the build, overridden per folder by a ``metadata.json`` beside the recordings (``{"language": "zh", "sex":
+"f", "style": "singing"}``, any of the three keys; it applies to the recordings in that folder, not below
+it).  Without either: language ``en``, style ``speaking``, no sex.
 """
 
 from __future__ import annotations
@@ -42,6 +48,9 @@ from ..features import save_wav
 
 VIDEO_SUFFIXES = (".mpg", ".mpeg", ".mp4", ".avi", ".mov", ".mkv", ".webm")
 EMA_SUFFIXES = (".mat", ".ema")
+METADATA_FILE = "metadata.json"
+"""Per-folder conditions of the recordings in that folder (see the module note)."""
+CONDITION_KEYS = ("language", "style", "sex")
 MARKER_FAPS: tuple[int, ...] = (51, 52, 59, 60, 53, 54)
 
 Log = Callable[[str], None]
@@ -191,6 +200,29 @@ def speaker_id(path: Path) -> str:
     if dataset in ("haskins", "mocha") or path.suffix.lower() in EMA_SUFFIXES:
         return stem.split("_")[0]
     return dataset_of(path)
+
+
+def _condition_value(key: str, value, where: str) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(f"{where}: {key} must be a non-empty string, got {value!r}")
+    return value.strip()
+
+
+def folder_metadata(folder: Path) -> dict[str, str]:
+    """The conditions ``folder/metadata.json`` sets for the recordings in ``folder`` ({} without the file)."""
+    path = Path(folder) / METADATA_FILE
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not a readable JSON file: {exc}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: must be a JSON object with any of {', '.join(CONDITION_KEYS)}")
+    unknown = sorted(set(data) - set(CONDITION_KEYS))
+    if unknown:
+        raise InputError(f"{path}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(CONDITION_KEYS)}")
+    return {key: _condition_value(key, value, str(path)) for key, value in data.items()}
 
 
 def utterance_name(path: Path) -> str:
@@ -390,8 +422,10 @@ def _segments(valid: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: CorpusSummary, *,
-                     source: str, length_tolerance_s: float, min_segment_s: float, sync: str = "off") -> None:
+                     source: str, length_tolerance_s: float, min_segment_s: float, sync: str = "off",
+                     conditions: dict[str, str] | None = None) -> None:
     name, speaker = utterance_name(path), speaker_id(path)
+    conditions = {"language": "en", "style": "speaking", **(conditions or {}), **folder_metadata(path.parent)}
     warnings: list[str] = []
     fps, sr = tracked.fps, tracked.sr
     video_s, audio_s = len(tracked.faps) / fps, len(tracked.audio) / sr
@@ -434,8 +468,9 @@ def _write_recording(path: Path, tracked: Tracked, out_dir: Path, summary: Corpu
         seg_audio = audio[int(round(a / fps * sr)): int(round(b / fps * sr))]
         meta = {
             "speaker": speaker,
-            "language": "en",
-            "style": "speaking",
+            "language": conditions["language"],
+            "style": conditions["style"],
+            **({"sex": conditions["sex"]} if "sex" in conditions else {}),
             "source": str(path),
             "dataset": dataset_of(path),
             "tracker": source if source != "video" else summary.tracker,
@@ -477,6 +512,9 @@ def build_corpus(
     sync: str = "auto",
     neutral_scope: str = "speaker",
     landmark_cache: str | Path | None = None,
+    language: str = "en",
+    style: str = "speaking",
+    sex: str | None = None,
     log: Log | None = None,
 ) -> CorpusSummary:
     """Turn recordings into a corpus folder (see the module note); returns and writes the summary.
@@ -494,6 +532,9 @@ def build_corpus(
         An explicit frame index always applies per clip.
     landmark_cache : folder keeping the MediaPipe landmarks per video (``NAME.npz``), so that
         rebuilding with other options does not track again.
+    language, style, sex : written to every ``NAME.json`` (sex only when given), except where a
+        ``metadata.json`` in a recording's folder says otherwise; a bad ``metadata.json`` fails the
+        recordings of its folder, with the reason.
     """
     if tracker not in ("mediapipe", "markers"):
         raise InputError(f"tracker must be 'mediapipe' or 'markers', got {tracker!r}")
@@ -503,6 +544,8 @@ def build_corpus(
         raise InputError(f"sync must be 'auto' or 'off', got {sync!r}")
     if neutral_scope not in ("speaker", "clip"):
         raise InputError(f"neutral_scope must be 'speaker' or 'clip', got {neutral_scope!r}")
+    conditions = {key: _condition_value(key, value, "corpus build")
+                  for key, value in (("language", language), ("style", style), ("sex", sex)) if value is not None}
     if fap_ids is not None:
         from ..faps import fap as _check_fap
 
@@ -516,7 +559,7 @@ def build_corpus(
     if not paths and not missing:
         summary.failures.append({"source": ", ".join(map(str, sources)), "reason": "no recordings found"})
     names = Counter(utterance_name(p) for p in paths)
-    write = dict(length_tolerance_s=length_tolerance_s, min_segment_s=min_segment_s, sync=sync)
+    write = dict(length_tolerance_s=length_tolerance_s, min_segment_s=min_segment_s, sync=sync, conditions=conditions)
 
     def failed(i: int, path: Path, exc: Exception) -> None:
         reason = str(exc) if isinstance(exc, MouthpieceError) else f"{type(exc).__name__}: {exc}"
@@ -591,7 +634,12 @@ def add_corpus_parser(subparsers) -> argparse.ArgumentParser:
     """Add ``corpus build SRC... -o CORPUS_DIR [--tracker ...]`` to a CLI's subparsers."""
     corpus = subparsers.add_parser("corpus", help="build a training corpus from recordings")
     actions = corpus.add_subparsers(dest="corpus_command", required=True)
-    p = actions.add_parser("build", help="videos (.mpg/.mp4...) and EMA (.mat/.ema) -> NAME.wav + NAME.fap.csv + NAME.json")
+    p = actions.add_parser(
+        "build", help="videos (.mpg/.mp4...) and EMA (.mat/.ema) -> NAME.wav + NAME.fap.csv + NAME.json",
+        description="Build a corpus folder from recordings. Each NAME.json records the recording's language, style "
+                    "and sex (what `mouthpiece experiment` compares): --language/--style/--sex for the whole build, "
+                    f"overridden for the recordings of one folder by a {METADATA_FILE} in that folder, e.g. "
+                    '{"language": "zh", "sex": "f", "style": "singing"} (any of the three keys).')
     p.add_argument("sources", nargs="+", help="files or folders (searched recursively)")
     p.add_argument("-o", "--output", required=True, help="corpus folder to write")
     p.add_argument("--tracker", choices=["mediapipe", "markers"], default="mediapipe",
@@ -608,6 +656,12 @@ def add_corpus_parser(subparsers) -> argparse.ArgumentParser:
                    help="speaker: one neutral face and FAPU per speaker over all their clips (MediaPipe)")
     p.add_argument("--landmark-cache", default=None,
                    help="folder to keep MediaPipe landmarks in (NAME.npz) so rebuilds skip the tracking")
+    p.add_argument("--language", default="en",
+                   help="language of the recordings, e.g. en, zh (default en); a folder's metadata.json overrides it")
+    p.add_argument("--style", default="speaking",
+                   help="speaking style, e.g. speaking, singing (default speaking); metadata.json overrides it")
+    p.add_argument("--sex", default=None,
+                   help="the speakers' sex, e.g. f, m (default: not recorded); metadata.json overrides it")
     p.set_defaults(func=cmd_corpus_build)
     return p
 
@@ -617,7 +671,8 @@ def cmd_corpus_build(args: argparse.Namespace) -> int:
     summary = build_corpus(
         args.sources, args.output, tracker=args.tracker, fap_ids=args.faps, neutral=args.neutral,
         max_gap_s=args.max_gap, min_segment_s=args.min_segment, length_tolerance_s=args.length_tolerance,
-        sync=args.sync, neutral_scope=args.neutral_scope, landmark_cache=args.landmark_cache, log=lambda m: print(m, file=sys.stderr),
+        sync=args.sync, neutral_scope=args.neutral_scope, landmark_cache=args.landmark_cache,
+        language=args.language, style=args.style, sex=args.sex, log=lambda m: print(m, file=sys.stderr),
     )
     print(summary.format())
     print(f"summary written to {Path(args.output) / 'corpus.json'}")
