@@ -336,9 +336,12 @@ def test_balance_speakers_cuts_the_largest_to_the_next():
 def test_select_states_searches_small_data_and_skips_large(corpus_obs):
     config, obs = corpus_obs
     n, scores = select_states(obs, TrainOptions(n_iter=5), FrontEndOptions(n_outputs=8))
-    assert set(scores) == {2, 4, 8} and n in scores and scores[n] == max(scores.values())
+    assert set(scores) == {2, 4, 8, 16, 32} and n in scores and scores[n] == max(scores.values())
     assert all(-1 <= r <= 1 for r in scores.values())
+    # above 10 minutes: one held-out split (the last third), same choices
     from mouthpiece.corpus import Observations
 
-    long = [Observations("x", np.zeros((70_000, 13)), np.zeros((70_000, 4)), list(PAPER_FAPS), {})]
-    assert select_states(long, TrainOptions(), None) == (8, {})
+    many = [Observations(o.name, np.tile(o.audio, (35, 1)), np.tile(o.visual, (35, 1)), o.fap_ids, o.meta) for o in obs]
+    assert sum(len(o) for o in many) > 60_000
+    n, scores = select_states(many, TrainOptions(n_iter=2), FrontEndOptions(n_outputs=8), choices=(2, 4))
+    assert set(scores) == {2, 4} and scores[n] == max(scores.values())
