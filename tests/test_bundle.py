@@ -313,6 +313,37 @@ def test_decoder_and_smoothing_defaults(members):
         load_bundle(rezip(members, manifest=edited_manifest(members, smoothing={"sigma_frames": -2})))
 
 
+def test_one_set_of_decoder_defaults(tmp_path, hmm):
+    """A bundle written without decoder settings, a manifest that lacks them and synthesis options not given
+    all fall back to the same values (mouthpiece.decoder_defaults)."""
+    from dataclasses import replace
+
+    from mouthpiece import decoder_defaults as d
+    from mouthpiece.cli import _synthesis_options
+    from mouthpiece.synth import SynthesisModel, SynthesisOptions
+
+    kwargs = {k: v for k, v in KWARGS.items() if k not in ("decoder", "smoothing")}
+    written = load_bundle(write_bundle(tmp_path / "plain.mpb", hmm=hmm, **kwargs))
+    assert written.manifest["decoder"] == {"method": d.METHOD, "lag_frames": d.LAG_FRAMES}
+    assert written.manifest["smoothing"] == {"sigma_frames": d.SIGMA_FRAMES}
+    assert SynthesisOptions() == SynthesisOptions(method=d.METHOD, sigma_frames=d.SIGMA_FRAMES)
+    model = SynthesisModel.from_bundle(written)
+    assert (model.defaults, model.lag_frames) == (SynthesisOptions(), d.LAG_FRAMES)
+    # a manifest without the fields (or with some of them) reads as one written with the defaults
+    bare = replace(written, manifest={k: v for k, v in written.manifest.items() if k not in ("decoder", "smoothing")})
+    model = SynthesisModel.from_bundle(bare)
+    assert (model.defaults, model.lag_frames) == (SynthesisOptions(), d.LAG_FRAMES)
+    partial = replace(bare, manifest={**bare.manifest, "decoder": {"method": "posterior"}})
+    model = SynthesisModel.from_bundle(partial)
+    assert (model.defaults.method, model.defaults.sigma_frames, model.lag_frames) == ("posterior", d.SIGMA_FRAMES,
+                                                                                      d.LAG_FRAMES)
+
+    class NoFlags:
+        method = sigma = None
+
+    assert _synthesis_options(bare, NoFlags()) == SynthesisOptions()
+
+
 # -- HMM parameters ------------------------------------------------------------------------------
 def with_arrays(members, **changes) -> bytes:
     arrays = dict(np.load(io.BytesIO(members[HMM_MEMBER])))

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from . import decoder_defaults
 from .errors import InputError, ModelError
 from .faps import FAP_TABLE
 from .features.config import FeatureConfig
@@ -81,7 +82,7 @@ _REQUIRED_KEYS: dict[str, type | tuple[type, ...]] = {
 }
 _HMM_ARRAYS = ("startprob", "transmat", "weights", "means", "covars")
 FRONTEND_KINDS = ("running-norm+context+projection",)
-DECODER_METHODS = ("viterbi", "posterior")
+DECODER_METHODS = decoder_defaults.METHODS
 
 
 class BundleError(ModelError):
@@ -217,8 +218,8 @@ def build_members(
     model_id = slugify(name) if model_id is None else model_id
     if not ID_RE.fullmatch(model_id):
         raise InputError(f"model id {model_id!r} is not a slug (1-64 of a-z 0-9 . _ -, starting with a letter or digit)")
-    decoder = {"method": "viterbi", "lag_frames": 10, **(decoder or {})}
-    smoothing = {"sigma_frames": 2.0, **(smoothing or {})}
+    decoder = {"method": decoder_defaults.METHOD, "lag_frames": decoder_defaults.LAG_FRAMES, **(decoder or {})}
+    smoothing = {"sigma_frames": decoder_defaults.SIGMA_FRAMES, **(smoothing or {})}
     arrays = _hmm_arrays(hmm)
     stored = dict(arrays)
     if frontend is not None:

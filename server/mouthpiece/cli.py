@@ -134,13 +134,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _synthesis_options(bundle, args):
+    from . import decoder_defaults
     from .synth import SynthesisOptions
 
     decoder = bundle.manifest.get("decoder", {})
     smoothing = bundle.manifest.get("smoothing", {})
     return SynthesisOptions(
-        method=args.method or decoder.get("method", "viterbi"),
-        sigma_frames=args.sigma if args.sigma is not None else smoothing.get("sigma_frames", 2.0),
+        method=args.method or decoder.get("method", decoder_defaults.METHOD),
+        sigma_frames=args.sigma if args.sigma is not None else smoothing.get("sigma_frames", decoder_defaults.SIGMA_FRAMES),
     )
 
 

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import decoder_defaults
 from ..errors import InputError
 from . import kernels
 from .model import JointHMM, _validate_frames
 
 __all__ = ["AudioVisualMap", "conditional_mean", "conditional_gains"]
 
-_METHODS = ("viterbi", "posterior")
+_METHODS = decoder_defaults.METHODS
 
 
 def conditional_gains(

@@ -11,6 +11,7 @@ from functools import cached_property
 
 import numpy as np
 
+from .. import decoder_defaults
 from ..errors import InputError
 from ..features import FeatureConfig
 from ..features.frontend import FrontEnd
@@ -44,9 +45,10 @@ class SynthesisModel:
             fap_ids=tuple(bundle.fap_ids),
             avmap=bundle.hmm.split(bundle.n_audio),
             defaults=SynthesisOptions(
-                method=decoder.get("method", "viterbi"), sigma_frames=float(smoothing.get("sigma_frames", 2.0))
+                method=decoder.get("method", decoder_defaults.METHOD),
+                sigma_frames=float(smoothing.get("sigma_frames", decoder_defaults.SIGMA_FRAMES)),
             ),
-            lag_frames=int(decoder.get("lag_frames", 3)),
+            lag_frames=int(decoder.get("lag_frames", decoder_defaults.LAG_FRAMES)),
             onnx_bytes=bundle.onnx_bytes,
             frontend=bundle.frontend,
         )

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import decoder_defaults
 from ..errors import InputError
 from ..faps import resample_track
 from ..features import FeatureConfig, mfcc
@@ -17,7 +18,7 @@ from ..features.frontend import FrontEnd
 from ..hmm import AudioVisualMap
 from .smoothing import apply_kernel, decimation_factor, output_kernel
 
-METHODS = ("viterbi", "posterior")
+METHODS = decoder_defaults.METHODS
 
 
 @dataclass(frozen=True)
@@ -29,8 +30,8 @@ class SynthesisOptions:
     sigma_frames : Gaussian smoothing sigma, in feature frames (0 = none).
     """
 
-    method: str = "viterbi"
-    sigma_frames: float = 2.0
+    method: str = decoder_defaults.METHOD
+    sigma_frames: float = decoder_defaults.SIGMA_FRAMES
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
