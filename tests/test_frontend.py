@@ -336,7 +336,8 @@ def test_balance_speakers_cuts_the_largest_to_the_next():
 def test_select_states_searches_small_data_and_skips_large(corpus_obs):
     config, obs = corpus_obs
     n, scores = select_states(obs, TrainOptions(n_iter=5), FrontEndOptions(n_outputs=8))
-    assert set(scores) == {2, 4, 8, 16, 32} and n in scores and scores[n] == max(scores.values())
+    # 6 x 3 s = 1800 frames, 12 dims (90 parameters a state): at most 1200 / 90 = 13 states
+    assert set(scores) == {2, 4, 8} and n in scores and scores[n] == max(scores.values())
     assert all(-1 <= r <= 1 for r in scores.values())
     # above 10 minutes: one held-out split (the last third), same choices
     from mouthpiece.corpus import Observations

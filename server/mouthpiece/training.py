@@ -105,13 +105,19 @@ def select_states(
 ) -> tuple[int, dict[int, float]]:
     """The number of states for this much data: inner cross-validation over the training utterances
     (``folds`` contiguous folds, each fit on the rest; above 10 minutes one split, the last third held out),
-    scored by the held-out lip correlation (mean r over the visual dimensions) of posterior decoding.  Small
+    scored by the held-out lip correlation (mean r over the visual dimensions) of posterior decoding, over the
+    choices that give each state at least as many training frames as a full-covariance Gaussian has
+    parameters (the inner validation of a 20-s recording is too noisy to be trusted with 32 states).  Small
     recordings (a user's minute) get few states, so full covariances stay well estimated; tens of minutes
     of one speaker support many (GRID s1, 10 minutes: 4 states r 0.71, 8 0.74, 32 0.77 on unseen clips).
     Returns ``(n_states, {n_states: inner r})``."""
     from .synth.offline import SynthesisOptions, synthesize_visual
 
     total = sum(len(o) for o in observations)
+    dims = (frontend.n_outputs if frontend is not None else observations[0].audio.shape[1]) + observations[0].visual.shape[1]
+    per_state = dims * (dims + 3) // 2  # a full-covariance Gaussian's parameters
+    most = max(min(choices), (2 * total // 3) // per_state)
+    choices = [n for n in choices if n <= most]  # a state gets at least as many frames as it has parameters
     pieces = list(observations)
     if total > AUTO_STATES_FOLDS_MAX_FRAMES and len(pieces) >= 3:
         split = len(pieces) - len(pieces) // 3
