@@ -66,6 +66,27 @@ def _normalise_kernel(X, mean, var, count, prior_frames, memory_frames, floor, g
     return count
 
 
+@njit(cache=True)
+def normalise_rows(X, row_slot, mean, var, count, prior_frames, memory_frames, floor, gate, limit, Z):  # pragma: no cover
+    """:func:`running_normalise` for rows of many streams at once: row ``i`` belongs to stream ``row_slot[i]``
+    whose carried state is ``mean[s], var[s], count[s]`` (updated in place); rows of one stream are in order.
+    The arithmetic of each row is exactly :func:`running_normalise`'s, so a batch equals its streams."""
+    T, d = X.shape
+    for k in range(T):
+        s = row_slot[k]
+        threshold = -gate * np.sqrt(max(var[s, 0], floor[0]))
+        if X[k, 0] - mean[s, 0] > threshold:
+            w = min(prior_frames + count[s] + 1.0, memory_frames)
+            count[s] += 1
+            for j in range(d):
+                delta = X[k, j] - mean[s, j]
+                mean[s, j] += delta / w
+                var[s, j] += (delta * (X[k, j] - mean[s, j]) - var[s, j]) / w
+        for j in range(d):
+            z = (X[k, j] - mean[s, j]) / np.sqrt(max(var[s, j], floor[j]))
+            Z[k, j] = min(max(z, -limit), limit)
+
+
 def running_normalise(
     X: np.ndarray, mean: np.ndarray, var: np.ndarray, count: int, prior_frames: float, memory_frames: float,
     var_floor: np.ndarray | float = 1e-12,

@@ -17,9 +17,9 @@ output ``FapBlock`` is built.  The output of each stream equals a ``StreamSessio
 with the same options to round-off (BLAS products instead of row-wise einsums; Viterbi states are
 identical because the recursion uses the same additions and first-maximiser rule).
 
-A model with an audio front-end runs one :class:`~mouthpiece.features.frontend.StreamingFrontEnd` per
-stream between the features and the log-densities (its recursion is per stream; everything after it is
-batched as before).
+A model with an audio front-end runs it between the features and the log-densities for all streams at once
+(one compiled pass of the running normalisation over the tick's rows, each stream's state in its slot; the
+context gathered from per-stream rings; one projection).
 
 Limits: input at the model's sample rate (no resampling), static features only (``deltas == 0``),
 and at most ``max_pending_samples`` pushed per stream between two ticks (push refuses more: the
@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..features.onnx_graph import band_kernel, cepstral_kernel, padded_window
-from ..features.frontend import StreamingFrontEnd
+from ..features.frontend import GATE_SIGMAS, Z_LIMIT, normalise_rows
 from ..features.reference import as_mono_float
 from ..hmm import kernels
 from .model import SynthesisModel
@@ -114,10 +114,15 @@ class StreamBatch:
         # Ring sizes: samples (power of two), decoder window (L + 1), visual frames for the FIR.
         self._C = 1 << int(np.ceil(np.log2(self.max_pending_samples + self._n_fft + 1)))
         self._R = self.lag_frames + 1
-        self._frontend = model.frontend
-        lookahead = 0 if self._frontend is None else self._frontend.lookahead_frames
+        self._frontend = fe = model.frontend
+        lookahead = 0 if fe is None else fe.lookahead_frames
         self._Rv = 2 * self._radius + self.lag_frames + lookahead + self._C // self._hop + 8
-        self._frontends: list[StreamingFrontEnd | None] = []  # one per slot when the model has a front-end
+        if fe is not None:  # the front-end's carried state per slot, its normalised frames in a ring
+            self._fe_offsets = np.asarray(fe.offsets, dtype=np.int64)
+            self._Rz = fe.history_frames + lookahead + self._C // self._hop + 8
+            self._fe_floor = np.ascontiguousarray(fe.var_floor, dtype=np.float64)
+            self._fe_center = np.asarray(fe.center, dtype=np.float64)
+            self._fe_projection = np.ascontiguousarray(fe.projection, dtype=np.float64)
         self._arange_fir = np.arange(-self._radius, self._radius + 1)
 
         self._ids: dict[int, int] = {}  # stream id -> slot
@@ -234,6 +239,16 @@ class StreamBatch:
             "_n_smoothed": ((), np.int64),  # feature index of the next frame to smooth
             "_pushed": ((), np.bool_),  # audio arrived since the stream's last tick
         }
+        fe = self._frontend
+        if fe is not None:
+            d = fe.n_inputs
+            shapes.update({
+                "_fe_mean": ((d,), np.float64), "_fe_var": ((d,), np.float64),
+                "_fe_updates": ((), np.int64),  # frames that updated the running statistics
+                "_fe_z": ((self._Rz, d), np.float64),  # normalised frames, by frame index mod _Rz
+                "_fe_n": ((), np.int64),  # frames normalised
+                "_fe_out": ((), np.int64),  # HMM frames emitted
+            })
         old = self._cap
         for name, (shape, dtype) in shapes.items():
             if self.method == "viterbi" and name in ("_alpha", "_log_b"):
@@ -249,7 +264,6 @@ class StreamBatch:
         self._slot_ids = ids
         self._free.extend(range(cap - 1, old - 1, -1))
         self._frames_view = np.lib.stride_tricks.sliding_window_view(self._ring, self._n_fft, axis=1)
-        self._frontends.extend([None] * (cap - old))
         self._cap = cap
 
     def _reset_slot(self, slot: int) -> None:
@@ -259,7 +273,11 @@ class StreamBatch:
         self._n_frames[slot] = 0
         self._n_fed[slot] = 0
         if self._frontend is not None:
-            self._frontends[slot] = StreamingFrontEnd(self._frontend)
+            self._fe_mean[slot] = self._frontend.init_mean
+            self._fe_var[slot] = self._frontend.init_var
+            self._fe_updates[slot] = 0
+            self._fe_n[slot] = 0
+            self._fe_out[slot] = 0
         self._n_visual[slot] = 0
         self._n_smoothed[slot] = 0
         self._pushed[slot] = False
@@ -334,19 +352,39 @@ class StreamBatch:
         return self._smooth(slots, final)
 
     def _through_frontends(self, slots, counts, audio, final: bool) -> tuple[np.ndarray, np.ndarray]:
-        """Each stream's new feature rows through its own front-end (and, ``final``, its flush):
-        the HMM frames that became final, grouped by stream in ``slots`` order, and their counts."""
-        out, new_counts, at = [], np.zeros_like(counts), 0
-        for i, slot in enumerate(slots.tolist()):
-            fe = self._frontends[slot]
-            n = int(counts[i])
-            y = fe.push(audio[at:at + n]) if n else fe.push(np.empty((0, fe.frontend.n_inputs)))
-            at += n
-            if final:
-                y = np.vstack([y, fe.flush()])
-            out.append(y)
-            new_counts[i] = len(y)
-        return np.vstack(out), new_counts
+        """The streams' new feature rows through the front-end, all streams at once: one compiled pass of the
+        running normalisation over the rows (each stream's state carried in its slot), the normalised frames
+        into each stream's ring, then the context of every frame now final (``final``: up to the stream's
+        last frame, repeated at the end as the offline transform does) and one projection.  Returns the HMM
+        frames grouped by stream in ``slots`` order, and their counts."""
+        fe = self._frontend
+        K = int(counts.sum())
+        Rz = self._Rz
+        if K:
+            row_slot = np.repeat(slots, counts)
+            row_start = np.cumsum(counts) - counts
+            Z = np.empty_like(audio)
+            normalise_rows(audio, row_slot, self._fe_mean, self._fe_var, self._fe_updates, float(fe.prior_frames),
+                           float(fe.memory_frames), self._fe_floor, float(GATE_SIGMAS), float(Z_LIMIT), Z)
+            t = np.repeat(self._fe_n[slots] - row_start, counts) + np.arange(K)
+            self._fe_z[row_slot, t % Rz] = Z
+            self._fe_n[slots] += counts
+        n = self._fe_n[slots]
+        limit = n if final else np.maximum(n - fe.lookahead_frames, 0)
+        done = self._fe_out[slots]
+        out_counts = np.maximum(limit - done, 0)
+        self._fe_out[slots] = np.maximum(done, limit)
+        Ko = int(out_counts.sum())
+        if not Ko:
+            return np.empty((0, fe.n_outputs)), out_counts
+        o_slot = np.repeat(slots, out_counts)
+        o_start = np.cumsum(out_counts) - out_counts
+        t = np.repeat(done - o_start, out_counts) + np.arange(Ko)
+        index = np.maximum(t[:, None] + self._fe_offsets[None, :], 0)
+        if final:
+            index = np.minimum(index, np.repeat(n - 1, out_counts)[:, None])
+        stacked = self._fe_z[o_slot[:, None], index % Rz].reshape(Ko, -1)
+        return (stacked - self._fe_center) @ self._fe_projection, out_counts
 
     def _decode(self, slots, counts, row_start, log_b, means) -> None:
         L, R = self.lag_frames, self._R
