@@ -49,24 +49,6 @@ Z_LIMIT = 6.0
 
 
 @njit(cache=True)
-def _normalise_kernel(X, mean, var, count, prior_frames, memory_frames, floor, gate, limit, Z):  # pragma: no cover
-    T, d = X.shape
-    for k in range(T):
-        threshold = -gate * np.sqrt(max(var[0], floor[0]))
-        if X[k, 0] - mean[0] > threshold:
-            w = min(prior_frames + count + 1.0, memory_frames)
-            count += 1
-            for j in range(d):
-                delta = X[k, j] - mean[j]
-                mean[j] += delta / w
-                var[j] += (delta * (X[k, j] - mean[j]) - var[j]) / w
-        for j in range(d):
-            z = (X[k, j] - mean[j]) / np.sqrt(max(var[j], floor[j]))
-            Z[k, j] = min(max(z, -limit), limit)
-    return count
-
-
-@njit(cache=True)
 def normalise_rows(X, row_slot, mean, var, count, prior_frames, memory_frames, floor, gate, limit, Z):  # pragma: no cover
     """:func:`running_normalise` for rows of many streams at once: row ``i`` belongs to stream ``row_slot[i]``
     whose carried state is ``mean[s], var[s], count[s]`` (updated in place); rows of one stream are in order.
@@ -97,16 +79,18 @@ def running_normalise(
     ``GATE_SIGMAS`` below the running mean do); ``var_floor`` is the (absolute) least variance a frame is
     divided by.  Returns ``(Z, mean, var, count)``: the normalised frames (clipped to +-``Z_LIMIT``) and the
     state after the last frame (to carry into the next call).  Chunking-invariant bit for bit: each
-    frame's arithmetic depends only on the carried state and the frame (one compiled loop, also used offline).
+    frame's arithmetic depends only on the carried state and the frame (the one-stream case of
+    :func:`normalise_rows`, which StreamBatch runs for all its streams).
     """
     X = np.ascontiguousarray(X, dtype=np.float64)
-    mean = np.array(mean, dtype=np.float64)
-    var = np.array(var, dtype=np.float64)
-    floor = np.broadcast_to(np.asarray(var_floor, dtype=np.float64), mean.shape).copy()
+    means = np.array(mean, dtype=np.float64)[None]
+    variances = np.array(var, dtype=np.float64)[None]
+    counts = np.array([int(count)], dtype=np.int64)
+    floor = np.broadcast_to(np.asarray(var_floor, dtype=np.float64), means.shape[1:]).copy()
     Z = np.empty_like(X)
-    count = _normalise_kernel(X, mean, var, int(count), float(prior_frames), float(memory_frames), floor,
-                              float(GATE_SIGMAS), float(Z_LIMIT), Z)
-    return Z, mean, var, int(count)
+    normalise_rows(X, np.zeros(len(X), dtype=np.int64), means, variances, counts, float(prior_frames),
+                   float(memory_frames), floor, float(GATE_SIGMAS), float(Z_LIMIT), Z)
+    return Z, means[0], variances[0], int(counts[0])
 
 
 def stack_context(Z: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
