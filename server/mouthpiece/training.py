@@ -111,8 +111,6 @@ def select_states(
     recordings (a user's minute) get few states, so full covariances stay well estimated; tens of minutes
     of one speaker support many (GRID s1, 10 minutes: 4 states r 0.71, 8 0.74, 32 0.77 on unseen clips).
     Returns ``(n_states, {n_states: inner r})``."""
-    from .synth.offline import SynthesisOptions, synthesize_visual
-
     total = sum(len(o) for o in observations)
     dims = (frontend.n_outputs if frontend is not None else observations[0].audio.shape[1]) + observations[0].visual.shape[1]
     per_state = dims * (dims + 3) // 2  # a full-covariance Gaussian's parameters

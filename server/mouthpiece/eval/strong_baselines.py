@@ -24,7 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..features.frontend import _ridge_directions, stack_context
+from ..features.frontend import ridge_coefficients, stack_context
 from ..synth.smoothing import smooth
 
 CONTEXT_OFFSETS = tuple(range(-20, 21, 4))
@@ -71,7 +71,7 @@ class ContextRidge:
         S = np.vstack([self.features(a) for a in audio])
         V = np.vstack(visual).astype(np.float64)
         self.s_mean_, self.v_mean_ = S.mean(axis=0), V.mean(axis=0)
-        self.coef_ = _ridge_directions(S - self.s_mean_, V - self.v_mean_)
+        self.coef_ = ridge_coefficients(S - self.s_mean_, V - self.v_mean_)
         return self
 
     def predict(self, audio: np.ndarray) -> np.ndarray:

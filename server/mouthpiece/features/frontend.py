@@ -31,7 +31,8 @@ from numba import njit
 
 from ..errors import InputError, ModelError
 
-__all__ = ["FrontEnd", "StreamingFrontEnd", "context_offsets", "fit_frontend", "running_normalise", "stack_context"]
+__all__ = ["FrontEnd", "StreamingFrontEnd", "context_index", "context_offsets", "fit_frontend", "normalise_rows",
+           "ridge_coefficients", "running_normalise", "stack_context"]
 
 VARIANCE_FLOOR = 0.25
 """Floor on the running variances, relative to the training variance.  Silence is nearly constant: without
@@ -93,11 +94,20 @@ def running_normalise(
     return Z, means[0], variances[0], int(counts[0])
 
 
+def context_index(t: np.ndarray, offsets, last: np.ndarray | int | None = None) -> np.ndarray:
+    """Frame indices ``(len(t), len(offsets))`` of the context of frames ``t``: frames before 0 repeat frame 0
+    and, when ``last`` (the stream's last frame) is given, frames past it repeat it.  The one rule for the
+    offline transform, a stream and a batch of streams."""
+    index = np.maximum(np.asarray(t)[:, None] + np.asarray(offsets)[None, :], 0)
+    if last is not None:
+        index = np.minimum(index, np.reshape(last, (-1, 1)))
+    return index
+
+
 def stack_context(Z: np.ndarray, offsets: tuple[int, ...]) -> np.ndarray:
     """Frames ``Z [shape=(T, d)]`` stacked over ``offsets`` -> ``(T, len(offsets) * d)``, edges repeated."""
     T = len(Z)
-    t = np.arange(T)
-    return np.concatenate([Z[np.clip(t + o, 0, T - 1)] for o in offsets], axis=1)
+    return Z[context_index(np.arange(T), offsets, T - 1)].reshape(T, -1)
 
 
 @dataclass(frozen=True)
@@ -277,15 +287,8 @@ class StreamingFrontEnd:
         if upto <= first:
             return self._empty
         fe = self.frontend
-        t = np.arange(first, upto)
-        last = self._count - 1
-        parts = []
-        for o in fe.offsets:
-            idx = np.maximum(t + o, 0)
-            if final:
-                idx = np.minimum(idx, last)
-            parts.append(self._z[idx - self._z_start])
-        out = (np.concatenate(parts, axis=1) - fe.center) @ fe.projection
+        index = context_index(np.arange(first, upto), fe.offsets, self._count - 1 if final else None)
+        out = (self._z[index - self._z_start].reshape(upto - first, -1) - fe.center) @ fe.projection
         self._emitted = upto
         keep_from = max(0, upto - fe.history_frames) - self._z_start
         if keep_from > 0:
@@ -308,7 +311,7 @@ def context_offsets(past: int, future: int, stride: int, lead: int = 0) -> tuple
     return tuple(offsets)
 
 
-def _ridge_directions(S: np.ndarray, V: np.ndarray, alphas=(1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)) -> np.ndarray:
+def ridge_coefficients(S: np.ndarray, V: np.ndarray, alphas=(1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)) -> np.ndarray:
     """Ridge coefficients ``(D, n_visual)`` from centred stacked frames to centred visual frames, the
     penalty chosen by generalised cross-validation on the training frames (one SVD)."""
     U, sv, Vt = np.linalg.svd(S, full_matrices=False)
@@ -348,9 +351,9 @@ def fit_frontend(
         raise InputError("fit_frontend needs one visual track per raw feature track")
     X = np.vstack(raw).astype(np.float64)
     init_mean, init_var = X.mean(axis=0), np.maximum(X.var(axis=0), 1e-9)
-    probe = FrontEnd(offsets, prior_frames, memory_frames, init_mean, init_var,
-                     np.zeros(len(offsets) * X.shape[1]), np.zeros((len(offsets) * X.shape[1], 1)))
-    S = np.vstack([probe.stacked(x) for x in raw])
+    floor = VARIANCE_FLOOR * init_var
+    S = np.vstack([stack_context(running_normalise(x, init_mean, init_var, 0, prior_frames, memory_frames, floor)[0],
+                                 offsets) for x in raw])
     center = S.mean(axis=0)
     S -= center
     V = np.vstack(visual).astype(np.float64)
@@ -360,7 +363,7 @@ def fit_frontend(
     if projection == "ridge+pca":
         if n_outputs < n_visual:
             raise InputError(f"ridge+pca needs n_outputs >= {n_visual} (the visual dimensions), got {n_outputs}")
-        B = _ridge_directions(S, V - V.mean(axis=0))
+        B = ridge_coefficients(S, V - V.mean(axis=0))
         pred = S @ B
         parts.append(B / np.maximum(pred.std(axis=0), 1e-12))
         n_pca = n_outputs - n_visual

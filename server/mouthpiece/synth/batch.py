@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..features.onnx_graph import band_kernel, cepstral_kernel, padded_window
-from ..features.frontend import GATE_SIGMAS, Z_LIMIT, normalise_rows
+from ..features.frontend import GATE_SIGMAS, Z_LIMIT, context_index, normalise_rows
 from ..features.reference import as_mono_float
 from ..hmm import kernels
 from .model import SynthesisModel
@@ -380,9 +380,7 @@ class StreamBatch:
         o_slot = np.repeat(slots, out_counts)
         o_start = np.cumsum(out_counts) - out_counts
         t = np.repeat(done - o_start, out_counts) + np.arange(Ko)
-        index = np.maximum(t[:, None] + self._fe_offsets[None, :], 0)
-        if final:
-            index = np.minimum(index, np.repeat(n - 1, out_counts)[:, None])
+        index = context_index(t, self._fe_offsets, np.repeat(n - 1, out_counts) if final else None)
         stacked = self._fe_z[o_slot[:, None], index % Rz].reshape(Ko, -1)
         return (stacked - self._fe_center) @ self._fe_projection, out_counts
 
