@@ -135,30 +135,19 @@ def pooled_folds(folds, systems=SYSTEMS) -> dict:
 
 # -- data ---------------------------------------------------------------------------------------------
 
-class Utt:
-    """One utterance with the product's features (``audio``) and the paper's (``paper``), same frames."""
-
-    def __init__(self, obs, paper_obs):
-        n = min(len(obs), len(paper_obs))
-        self.name, self.meta, self.fap_ids = obs.name, obs.meta, obs.fap_ids
-        self.audio, self.visual = obs.audio[:n], obs.visual[:n]
-        self.paper = type(paper_obs)(paper_obs.name, paper_obs.audio[:n], paper_obs.visual[:n], paper_obs.fap_ids,
-                                     paper_obs.meta)
-
-    def __len__(self):
-        return len(self.audio)
-
-
 def load(corpus: Path) -> list:
+    """The corpus with the product's features; each utterance carries its paper-feature twin (``.paper``),
+    both trimmed to the same frames."""
     from mouthpiece.corpus import Observations
 
     product = load_corpus_observations(corpus, FeatureConfig.cepstra(), PAPER_FAPS)
     paper = load_corpus_observations(corpus, FeatureConfig.paper(), PAPER_FAPS)
     out = []
     for a, b in zip(product, paper):
-        u = Utt(a, b)
-        out.append(Observations(u.name, u.audio, u.visual, u.fap_ids, {**u.meta}))
-        out[-1].paper = u.paper
+        n = min(len(a), len(b))
+        o = Observations(a.name, a.audio[:n], a.visual[:n], a.fap_ids, a.meta)
+        o.paper = Observations(b.name, b.audio[:n], b.visual[:n], b.fap_ids, b.meta)
+        out.append(o)
     return out
 
 

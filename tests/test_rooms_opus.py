@@ -16,7 +16,7 @@ from mouthpiece.wire import codec, opus
 from mouthpiece.wire import stream_pb2 as pb
 from mouthpiece.wire.hello import AudioDecoder
 from api_support import LiveServer, cached_bundle, make_settings
-from test_rooms_server import _cleanup_redis, _start_pair, redis_answers  # noqa: F401
+from test_rooms_server import _cleanup_redis, _start_pair, bundle, pcm, redis_answers  # noqa: F401
 from rooms_support import Participant, eventually
 
 pytestmark = pytest.mark.timeout(240)
@@ -52,20 +52,6 @@ class Peer(Participant):
     def fap_messages(self, pid: int) -> list[tuple[pb.FapFrames, int]]:
         return [(r.msg.participant_faps.faps, r.size) for r in self.received
                 if r.msg.WhichOneof("message") == "participant_faps" and r.msg.participant_faps.participant == pid]
-
-
-@pytest.fixture(scope="module")
-def bundle():
-    return cached_bundle("room-model")
-
-
-@pytest.fixture(scope="module")
-def pcm(shared_data) -> np.ndarray:
-    from mouthpiece.features import load_audio, resample
-
-    y, sr = load_audio(shared_data / "speech" / "english" / "arctic_a0007.wav")
-    y = resample(y, sr, 16000) if sr != 16000 else y
-    return np.clip(np.rint(np.asarray(y) * 32767), -32768, 32767).astype(np.int16)
 
 
 @pytest.fixture(scope="module")
